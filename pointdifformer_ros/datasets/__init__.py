@@ -1,0 +1,87 @@
+"""Dataset readers behind one interface (:class:`SequenceReader` of :class:`Frame`) and writers.
+
+``open_sequence(path)`` recognises a KITTI odometry root (``sequences/``) or sequence folder
+(``sequences/XX`` with ``velodyne/``), a Boreas sequence folder (``lidar/`` + ``applanix/``) and
+a ROS 1 / ROS 2 bag (``.bag``, ``.mcap``, ``.db3`` or a rosbag2 folder).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pointdifformer_ros.datasets.base import Frame, SequenceReader
+from pointdifformer_ros.errors import UserError
+
+__all__ = ["Frame", "SequenceReader", "detect_kind", "open_sequence"]
+
+
+def detect_kind(path: str | os.PathLike) -> str:
+    """'kitti', 'kitti-sequence', 'boreas' or 'bag' for an input path; UserError otherwise."""
+    from pointdifformer_ros.datasets.bag import is_bag
+
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path} does not exist")
+    if is_bag(path):
+        return "bag"
+    if path.is_dir():
+        if (path / "sequences").is_dir():
+            return "kitti"
+        if (path / "velodyne").is_dir():
+            return "kitti-sequence"
+        if (path / "lidar").is_dir() and (path / "applanix").is_dir():
+            return "boreas"
+    raise UserError(f"{path} is not a KITTI, Boreas or bag input "
+                    "(expected ROOT/sequences/, sequences/XX/velodyne/, lidar/ + applanix/, "
+                    "a .bag/.mcap/.db3 file or a rosbag2 folder)")
+
+
+def _kitti_sequence_name(root: Path, wanted: str | None) -> str:
+    if wanted is not None:
+        return wanted
+    found = sorted(p.name for p in (root / "sequences").iterdir() if (p / "velodyne").is_dir())
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise UserError(f"{root / 'sequences'} has no sequence with a velodyne/ folder")
+    raise UserError(f"{root} has sequences {', '.join(found)}; choose one with --sequence")
+
+
+def open_sequence(path: str | os.PathLike, *, sequence: str | None = None, points_topic: str | None = None,
+                  gt_topic: str | None = None, gt_file: str | os.PathLike | None = None, start: int = 0,
+                  limit: int | None = None) -> SequenceReader:
+    """Open any supported input as a SequenceReader (see the module docstring for the layouts).
+
+    ``sequence`` applies to KITTI roots (default: the only sequence present); ``points_topic``,
+    ``gt_topic`` and ``gt_file`` apply to bags only.
+    """
+    path = Path(path)
+    kind = detect_kind(path)
+    if kind != "bag":
+        given = [n for n, v in (("points_topic", points_topic), ("gt_topic", gt_topic), ("gt_file", gt_file))
+                 if v is not None]
+        if given:
+            raise UserError(f"{', '.join(given)} only apply to bag inputs; {path} is a {kind.split('-')[0]} input")
+    if kind == "bag":
+        if sequence is not None:
+            raise UserError(f"sequence only applies to KITTI inputs; {path} is a bag")
+        from pointdifformer_ros.datasets.bag import BagSequence
+
+        return BagSequence(path, points_topic=points_topic, gt_topic=gt_topic, gt_file=gt_file, start=start,
+                           limit=limit)
+    if kind == "boreas":
+        if sequence is not None:
+            raise UserError(f"sequence only applies to KITTI inputs; {path} is a Boreas folder")
+        from pointdifformer_ros.datasets.boreas import BoreasSequence
+
+        return BoreasSequence(path, start=start, limit=limit)
+    from pointdifformer_ros.datasets.kitti import KittiSequence
+
+    if kind == "kitti-sequence":
+        seqdir = path.resolve()
+        if seqdir.parent.name != "sequences":
+            raise UserError(f"{path} has velodyne/ but is not inside a KITTI sequences/ folder")
+        if sequence is not None and sequence != seqdir.name:
+            raise UserError(f"{path} is KITTI sequence {seqdir.name}, not {sequence}")
+        return KittiSequence(seqdir.parent.parent, sequence=seqdir.name, start=start, limit=limit)
+    return KittiSequence(path, sequence=_kitti_sequence_name(path, sequence), start=start, limit=limit)

@@ -1,0 +1,217 @@
+"""ROS 1 (.bag) and ROS 2 (sqlite3 / mcap, folder or single file) bags via rosbags ``AnyReader``.
+
+Scans come from a ``sensor_msgs/PointCloud2`` topic (chosen automatically when there is
+exactly one), stamped with their *header* stamp, not the record time. Ground truth, taken as
+the LiDAR pose in the world frame, comes from a nav_msgs/Odometry, geometry_msgs/PoseStamped,
+PoseWithCovarianceStamped or TransformStamped topic, or from a TUM or KITTI file, and is
+matched to each scan by stamp (KITTI files, which have no stamps, by index; their poses are
+taken as LiDAR poses, with no camera calibration applied).
+Bags without embedded message definitions are decoded with the ROS 2 Humble typestore.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC, Frame
+from pointdifformer_ros.datasets.kitti import slice_range
+from pointdifformer_ros.datasets.poses import read_pose_file
+from pointdifformer_ros.errors import UserError
+from pointdifformer_ros.geometry import rotation_from_quaternion
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+GT_TYPES = (
+    "nav_msgs/msg/Odometry",
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "geometry_msgs/msg/TransformStamped",
+)
+BAG_SUFFIXES = (".bag", ".mcap", ".db3")
+_NS = 1_000_000_000
+
+
+def is_bag(path: Path) -> bool:
+    """True for a bag file (.bag/.mcap/.db3) or a rosbag2 folder (metadata.yaml)."""
+    return (path.is_file() and path.suffix in BAG_SUFFIXES) or (path.is_dir() and (path / "metadata.yaml").is_file())
+
+
+def default_typestore() -> Any:
+    """The typestore used for bags that carry no message definitions (and by the bag writer)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
+def open_reader(path: Path) -> Any:
+    """An opened rosbags AnyReader; problems opening become UserError. Caller closes it."""
+    from rosbags.highlevel import AnyReader
+
+    if not path.exists():
+        raise UserError(f"{path} does not exist")
+    try:
+        reader = AnyReader([path], default_typestore=default_typestore())
+        reader.open()
+    except Exception as exc:  # rosbags raises several unrelated types for unreadable bags
+        raise UserError(f"cannot open bag {path}: {exc}") from None
+    return reader
+
+
+def header_ns(msg: Any) -> int:
+    return int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
+
+
+def pose_of(msg: Any, msgtype: str) -> np.ndarray:
+    """4x4 pose of a ground-truth message of one of GT_TYPES."""
+    if msgtype == "geometry_msgs/msg/TransformStamped":
+        t, q = msg.transform.translation, msg.transform.rotation
+    else:
+        pose = msg.pose if msgtype == "geometry_msgs/msg/PoseStamped" else msg.pose.pose
+        t, q = pose.position, pose.orientation
+    out = np.eye(4)
+    out[:3, :3] = rotation_from_quaternion(np.array([q.x, q.y, q.z, q.w]))
+    out[:3, 3] = (t.x, t.y, t.z)
+    return out
+
+
+def _describe(topics: dict[str, Any]) -> str:
+    return ", ".join(f"{name} ({info.msgtype})" for name, info in sorted(topics.items())) or "none"
+
+
+def _pick_points_topic(path: Path, topics: dict[str, Any], wanted: str | None) -> str:
+    if wanted is not None:
+        if wanted not in topics:
+            raise UserError(f"topic {wanted} is not in {path}; available: {_describe(topics)}")
+        if topics[wanted].msgtype != POINTCLOUD2:
+            raise UserError(f"topic {wanted} in {path} is {topics[wanted].msgtype}, not {POINTCLOUD2}")
+        return wanted
+    clouds = sorted(t for t, info in topics.items() if info.msgtype == POINTCLOUD2)
+    if not clouds:
+        raise UserError(f"{path} has no {POINTCLOUD2} topic; available: {_describe(topics)}")
+    if len(clouds) > 1:
+        raise UserError(f"{path} has several PointCloud2 topics ({', '.join(clouds)}); choose one with --points-topic")
+    return clouds[0]
+
+
+def _pick_gt_topic(path: Path, topics: dict[str, Any], wanted: str | None) -> str | None:
+    if wanted is not None:
+        if wanted not in topics:
+            raise UserError(f"topic {wanted} is not in {path}; available: {_describe(topics)}")
+        if topics[wanted].msgtype not in GT_TYPES:
+            raise UserError(f"topic {wanted} in {path} is {topics[wanted].msgtype}; ground truth must be one of "
+                            f"{', '.join(GT_TYPES)}")
+        return wanted
+    candidates = sorted(t for t, info in topics.items() if info.msgtype in GT_TYPES and info.msgcount > 0)
+    if GROUND_TRUTH_TOPIC in candidates:
+        return GROUND_TRUTH_TOPIC
+    if len(candidates) > 1:
+        raise UserError(f"{path} has several pose topics ({', '.join(candidates)}); choose the ground truth "
+                        f"with --gt-topic")
+    return candidates[0] if candidates else None
+
+
+class BagSequence:
+    """Frames from a PointCloud2 topic of a bag, with ground truth when a pose topic or gt_file gives it.
+
+    A scan with no ground-truth stamp within ``gt_tolerance_s`` (default 5 ms) raises UserError
+    when it is reached. ``start``/``limit`` count PointCloud2 messages in record order.
+    """
+
+    def __init__(self, path: str | os.PathLike, points_topic: str | None = None, gt_topic: str | None = None,
+                 gt_file: str | os.PathLike | None = None, start: int = 0, limit: int | None = None,
+                 gt_tolerance_s: float = 0.005):
+        self.path = Path(path)
+        self.name = self.path.stem if self.path.is_file() else self.path.name
+        if gt_topic is not None and gt_file is not None:
+            raise UserError("give ground truth either as a topic or as a file, not both")
+        self.gt_tolerance_ns = int(round(gt_tolerance_s * 1e9))
+        reader = open_reader(self.path)
+        try:
+            topics = reader.topics
+            if reader.message_count == 0:
+                raise UserError(f"{self.path} is an empty bag (no messages)")
+            self.points_topic = _pick_points_topic(self.path, topics, points_topic)
+            total = topics[self.points_topic].msgcount
+            if total == 0:
+                raise UserError(f"topic {self.points_topic} in {self.path} has no messages")
+            self._check_fields(reader, topics[self.points_topic].connections)
+            self.gt_topic = None if gt_file is not None else _pick_gt_topic(self.path, topics, gt_topic)
+            self._gt_ns: np.ndarray | None = None
+            self._gt_poses: np.ndarray | None = None
+            if self.gt_topic is not None:
+                self._gt_ns, self._gt_poses = self._read_gt_topic(reader, topics[self.gt_topic])
+        finally:
+            reader.close()
+        self.gt_file = None if gt_file is None else Path(gt_file)
+        if self.gt_file is not None:
+            stamps, poses = read_pose_file(self.gt_file)
+            if stamps is None and len(poses) != total:
+                raise UserError(f"{self.gt_file} has {len(poses)} poses for {total} scans on {self.points_topic}")
+            self._gt_poses = poses
+            if stamps is not None:
+                self._gt_ns = np.round(stamps * 1e9).astype(np.int64)
+        self.first, self.count = slice_range(total, start, limit, f"{self.path} {self.points_topic}")
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return self._gt_poses is not None
+
+    def _check_fields(self, reader: Any, connections: list[Any]) -> None:
+        """Fail before any output is written when the scans lack x, y or z."""
+        from pointdifformer_ros.pointcloud2 import read_scan
+
+        conn, _, raw = next(reader.messages(connections=connections))
+        try:
+            read_scan(reader.deserialize(raw, conn.msgtype))
+        except UserError as exc:
+            raise UserError(f"{self.path} {self.points_topic}: {exc}") from None
+
+    def _read_gt_topic(self, reader: Any, info: Any) -> tuple[np.ndarray, np.ndarray]:
+        stamps, poses = [], []
+        for conn, _, raw in reader.messages(connections=info.connections):
+            msg = reader.deserialize(raw, conn.msgtype)
+            stamps.append(header_ns(msg))
+            poses.append(pose_of(msg, conn.msgtype))
+        if not poses:
+            raise UserError(f"ground-truth topic {self.gt_topic} in {self.path} has no messages")
+        ns = np.asarray(stamps, dtype=np.int64)
+        order = np.argsort(ns, kind="stable")
+        return ns[order], np.stack(poses)[order]
+
+    def _gt_for(self, index: int, stamp_ns: int) -> np.ndarray | None:
+        if self._gt_poses is None:
+            return None
+        if self._gt_ns is None:  # KITTI file: one pose per scan, in order
+            return self._gt_poses[index].copy()
+        k = int(np.searchsorted(self._gt_ns, stamp_ns))
+        near = [j for j in (k - 1, k) if 0 <= j < len(self._gt_ns)]
+        best = min(near, key=lambda j: abs(int(self._gt_ns[j]) - stamp_ns))
+        if abs(int(self._gt_ns[best]) - stamp_ns) > self.gt_tolerance_ns:
+            source = self.gt_file or f"{self.path} {self.gt_topic}"
+            raise UserError(f"no ground truth within {self.gt_tolerance_ns / 1e6:g} ms of scan at stamp "
+                            f"{stamp_ns // _NS}.{stamp_ns % _NS:09d} s (from {source})")
+        return self._gt_poses[best].copy()
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __iter__(self) -> Iterator[Frame]:
+        from pointdifformer_ros.pointcloud2 import read_scan
+
+        reader = open_reader(self.path)
+        try:
+            connections = reader.topics[self.points_topic].connections
+            for index, (conn, _, raw) in enumerate(reader.messages(connections=connections)):
+                if index < self.first:
+                    continue
+                if index >= self.first + self.count:
+                    break
+                msg = reader.deserialize(raw, conn.msgtype)
+                stamp_ns = header_ns(msg)
+                scan = read_scan(msg)
+                yield Frame(stamp=stamp_ns / _NS, points=scan.xyz, pose=self._gt_for(index, stamp_ns),
+                            intensity=scan.intensity, ring=scan.ring, time=scan.time)
+        finally:
+            reader.close()

@@ -1,0 +1,230 @@
+"""KITTI odometry sequences: ``ROOT/sequences/XX/{velodyne/*.bin,times.txt,calib.txt}`` + ``ROOT/poses/XX.txt``.
+
+The ground truth in ``poses/XX.txt`` is the pose of cam0; the LiDAR pose is ``Tr⁻¹ · P · Tr``
+with ``Tr`` (velodyne → cam0) from ``calib.txt``. Each result is projected onto the nearest
+rotation (the official file prints ~7 digits, so its rotations are orthonormal only to ~2e-7),
+which makes the yielded poses exactly rigid and lets them survive a quaternion round trip.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from pointdifformer_ros.datasets.base import Frame
+from pointdifformer_ros.datasets.poses import atomic_write_text, kitti_poses_text, read_kitti_poses
+from pointdifformer_ros.errors import UserError
+
+_POINT_BYTES = 16  # float32 x, y, z, reflectance
+
+
+def nearest_rotation(poses: np.ndarray) -> np.ndarray:
+    """Replace each (…, 4, 4) pose's rotation block by the nearest rotation matrix (SVD)."""
+    poses = np.array(poses, dtype=np.float64)
+    u, _, vt = np.linalg.svd(poses[..., :3, :3])
+    d = np.sign(np.linalg.det(u @ vt))
+    u[..., :, 2] *= d[..., None]
+    poses[..., :3, :3] = u @ vt
+    poses[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    return poses
+
+
+def read_calib_tr(calib_path: str | os.PathLike) -> np.ndarray:
+    """The 4x4 velodyne → cam0 transform ``Tr`` from a KITTI calib.txt."""
+    path = Path(calib_path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"cannot read calibration {path}: {exc.__class__.__name__}") from None
+    for lineno, line in enumerate(lines, start=1):
+        key, sep, rest = line.partition(":")
+        if sep and key.strip() in ("Tr", "Tr_velo_to_cam"):
+            try:
+                values = np.array([float(v) for v in rest.split()], dtype=np.float64)
+            except ValueError:
+                raise UserError(f"{path}:{lineno}: Tr is not numeric") from None
+            if values.size != 12 or not np.all(np.isfinite(values)):
+                raise UserError(f"{path}:{lineno}: Tr must have 12 finite numbers, found {values.size}")
+            tr = np.eye(4)
+            tr[:3, :] = values.reshape(3, 4)
+            if abs(np.linalg.det(tr[:3, :3]) - 1.0) > 1e-3:
+                raise UserError(f"{path}:{lineno}: Tr is not a rigid transform")
+            return tr
+    raise UserError(f"{path}: no 'Tr:' line (velodyne to cam0 calibration)")
+
+
+def read_lidar_poses(poses_txt: str | os.PathLike, calib_or_tr: str | os.PathLike | np.ndarray) -> np.ndarray:
+    """LiDAR poses (M, 4, 4) from a KITTI cam0 pose file: ``Tr⁻¹ · P · Tr``, rotations made orthonormal.
+
+    ``calib_or_tr`` is a calib.txt path or a 4x4 / 3x4 ``Tr`` array.
+    """
+    if isinstance(calib_or_tr, (str, os.PathLike)):
+        tr = read_calib_tr(calib_or_tr)
+    else:
+        arr = np.asarray(calib_or_tr, dtype=np.float64)
+        tr = np.eye(4)
+        tr[: arr.shape[0], :] = arr
+    cam_poses = read_kitti_poses(poses_txt)
+    return nearest_rotation(np.linalg.inv(tr) @ cam_poses @ tr)
+
+
+def _read_times(path: Path) -> np.ndarray:
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"cannot read {path}: {exc.__class__.__name__}") from None
+    stamps = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            stamps.append(float(line.split()[0]))
+        except ValueError:
+            raise UserError(f"{path}:{lineno}: not a timestamp: {line.strip()[:40]!r}") from None
+    return np.asarray(stamps, dtype=np.float64)
+
+
+class KittiSequence:
+    """Frames of one KITTI odometry sequence, with LiDAR ground-truth poses when poses/XX.txt exists.
+
+    calib.txt is needed only to convert the poses; it is validated whenever it exists.
+    Every .bin's size is checked on open, so a truncated file fails before any frame is used.
+    """
+
+    def __init__(self, root: str | os.PathLike, sequence: str = "00", start: int = 0, limit: int | None = None):
+        self.root = Path(root)
+        self.sequence = str(sequence)
+        self.name = f"kitti-{self.sequence}"
+        seqdir = self.root / "sequences" / self.sequence
+        velodyne = seqdir / "velodyne"
+        if not velodyne.is_dir():
+            raise UserError(f"{velodyne} is not a directory (expected KITTI ROOT/sequences/{self.sequence}/velodyne)")
+        bins = sorted(velodyne.glob("*.bin"))
+        if not bins:
+            raise UserError(f"{velodyne} has no .bin scans")
+        for path in bins:
+            if path.stat().st_size % _POINT_BYTES:
+                raise UserError(f"{path} is truncated: {path.stat().st_size} bytes is not a multiple of "
+                                f"{_POINT_BYTES} (float32 x, y, z, reflectance)")
+        times_path = seqdir / "times.txt"
+        if not times_path.is_file():
+            raise UserError(f"{times_path} is missing")
+        stamps = _read_times(times_path)
+        if len(stamps) != len(bins):
+            raise UserError(f"{times_path} has {len(stamps)} timestamps for {len(bins)} scans in {velodyne}")
+
+        calib_path = seqdir / "calib.txt"
+        poses_path = self.root / "poses" / f"{self.sequence}.txt"
+        self.tr = read_calib_tr(calib_path) if calib_path.exists() else None
+        poses = None
+        if poses_path.exists():
+            if self.tr is None:
+                raise UserError(f"{calib_path} is missing (needed to convert {poses_path} to LiDAR poses)")
+            poses = read_lidar_poses(poses_path, self.tr)
+            if len(poses) != len(bins):
+                raise UserError(f"{poses_path} has {len(poses)} poses for {len(bins)} scans in {velodyne}")
+
+        self.first, self.count = slice_range(len(bins), start, limit, str(velodyne))
+        sel = slice(self.first, self.first + self.count)
+        self.bins = bins[sel]
+        self.stamps = stamps[sel]
+        self.poses = None if poses is None else poses[sel]
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i, path in enumerate(self.bins):
+            data = read_bin(path, 4)
+            yield Frame(stamp=float(self.stamps[i]), points=np.ascontiguousarray(data[:, :3]),
+                        pose=None if self.poses is None else self.poses[i].copy(),
+                        intensity=np.ascontiguousarray(data[:, 3]))
+
+
+def read_bin(path: Path, columns: int) -> np.ndarray:
+    """A float32 point file as (N, columns); a size that does not divide is reported as truncated."""
+    try:
+        raw = np.fromfile(path, dtype="<f4")
+    except OSError as exc:
+        raise UserError(f"cannot read {path}: {exc.__class__.__name__}") from None
+    if raw.size % columns:
+        raise UserError(f"{path} is truncated: {raw.size * 4} bytes is not a multiple of {columns * 4}")
+    return raw.reshape(-1, columns)
+
+
+def slice_range(total: int, start: int, limit: int | None, what: str) -> tuple[int, int]:
+    """Validate --start/--limit against ``total`` items -> (first index, count)."""
+    if start < 0:
+        raise UserError(f"start must be >= 0, got {start}")
+    if limit is not None and limit < 1:
+        raise UserError(f"limit must be >= 1, got {limit}")
+    if start >= total:
+        raise UserError(f"start {start} is past the end of {what} ({total} scans)")
+    count = total - start if limit is None else min(limit, total - start)
+    return start, count
+
+
+_IDENTITY_TR = "Tr: 1.0 0.0 0.0 0.0 0.0 1.0 0.0 0.0 0.0 0.0 1.0 0.0\n"
+
+
+def write_kitti_sequence(root: str | os.PathLike, frames: Iterable[Frame], sequence: str = "00",
+                         overwrite: bool = False) -> int:
+    """Write frames as KITTI ``ROOT/sequences/XX/{velodyne,times.txt,calib.txt}`` + ``ROOT/poses/XX.txt``.
+
+    The frames' poses are LiDAR poses, so calib.txt holds an identity ``Tr`` (camera = LiDAR) and
+    poses/XX.txt holds the LiDAR poses themselves; KittiSequence reads back exactly what was written.
+    Frames without intensity get reflectance 0. No poses file is written when no frame has a pose.
+    Everything is written under a temporary directory in ROOT and renamed into place; an existing
+    sequence or poses file is refused unless ``overwrite``. Returns the number of frames written.
+    """
+    root = Path(root)
+    sequence = str(sequence)
+    seq_out = root / "sequences" / sequence
+    poses_out = root / "poses" / f"{sequence}.txt"
+    existing = [p for p in (seq_out, poses_out) if p.exists()]
+    if existing and not overwrite:
+        raise UserError(f"{existing[0]} exists (use --overwrite to replace it)")
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".kitti-{sequence}.", suffix=".partial", dir=root))
+    try:
+        velodyne = tmp / "velodyne"
+        velodyne.mkdir()
+        stamps: list[float] = []
+        poses: list[np.ndarray | None] = []
+        for i, frame in enumerate(frames):
+            pts = np.asarray(frame.points, dtype=np.float32).reshape(-1, 3)
+            data = np.empty((len(pts), 4), dtype="<f4")
+            data[:, :3] = pts
+            data[:, 3] = 0.0 if frame.intensity is None else frame.intensity
+            data.tofile(velodyne / f"{i:06d}.bin")
+            stamps.append(float(frame.stamp))
+            poses.append(frame.pose)
+        if not stamps:
+            raise UserError("no frames to write")
+        with_pose = sum(p is not None for p in poses)
+        if with_pose not in (0, len(poses)):
+            raise UserError(f"only {with_pose} of {len(poses)} frames have a pose; KITTI needs all or none")
+        (tmp / "times.txt").write_text("".join(f"{repr(s)}\n" for s in stamps))
+        (tmp / "calib.txt").write_text(_IDENTITY_TR)
+        if with_pose:
+            atomic_write_text(tmp / "poses.txt", kitti_poses_text(np.stack(poses)))
+        _move_into_place(tmp, seq_out, poses_out, bool(with_pose))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return len(stamps)
+
+
+def _move_into_place(tmp: Path, seq_out: Path, poses_out: Path, with_pose: bool) -> None:
+    seq_out.parent.mkdir(parents=True, exist_ok=True)
+    poses_out.parent.mkdir(parents=True, exist_ok=True)
+    if seq_out.exists():
+        shutil.rmtree(seq_out) if seq_out.is_dir() else seq_out.unlink()
+    if with_pose:
+        os.replace(tmp / "poses.txt", poses_out)
+    elif poses_out.exists():
+        poses_out.unlink()  # a stale ground truth must not pair with the new scans
+    os.replace(tmp, seq_out)  # tmp holds exactly the sequence folder's contents now

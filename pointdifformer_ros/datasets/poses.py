@@ -1,0 +1,136 @@
+"""Trajectory files: TUM (``stamp tx ty tz qx qy qz qw``) and KITTI (3x4 row-major per line).
+
+Readers validate every line and raise :class:`UserError` naming the file and line number.
+Writers use full float precision (``repr``), so a written file reads back bit-for-bit, and
+write atomically (temporary file in the same directory, then ``os.replace``). Both formats
+are the ones ``evo`` reads (``file_interface.read_tum_trajectory_file`` /
+``read_kitti_poses_file``).
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from pointdifformer_ros.errors import UserError
+
+
+def _rows(path: Path, width: int, kind: str) -> np.ndarray:
+    """Parse a whitespace-separated numeric file into (M, width) float64, skipping blank/# lines."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"cannot read {kind} file {path}: {exc.__class__.__name__}: {exc}") from None
+    rows: list[list[float]] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        parts = stripped.split()
+        if len(parts) != width:
+            raise UserError(f"{path}:{lineno}: expected {width} numbers per {kind} line, found {len(parts)}")
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            raise UserError(f"{path}:{lineno}: not a number in {kind} line: {stripped[:60]!r}") from None
+        if not all(np.isfinite(values)):
+            raise UserError(f"{path}:{lineno}: non-finite value in {kind} line")
+        rows.append(values)
+    if not rows:
+        raise UserError(f"{path}: no poses in {kind} file")
+    return np.asarray(rows, dtype=np.float64)
+
+
+def _poses_from_rows(rows: np.ndarray) -> np.ndarray:
+    poses = np.zeros((len(rows), 4, 4))
+    poses[:, :3, :] = rows.reshape(-1, 3, 4)
+    poses[:, 3, 3] = 1.0
+    return poses
+
+
+def read_kitti_poses(path: str | os.PathLike) -> np.ndarray:
+    """Read a KITTI pose file -> (M, 4, 4) float64, exactly as written (no re-orthonormalisation)."""
+    return _poses_from_rows(_rows(Path(path), 12, "KITTI pose"))
+
+
+def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory -> (stamps (M,) seconds, poses (M, 4, 4)); quaternions are normalised."""
+    path = Path(path)
+    rows = _rows(path, 8, "TUM")
+    norms = np.linalg.norm(rows[:, 4:8], axis=1)
+    if np.any(norms < 1e-9):
+        bad = int(np.argmax(norms < 1e-9))
+        raise UserError(f"{path}: zero quaternion in pose {bad + 1}")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
+    poses[:, :3, 3] = rows[:, 1:4]
+    return rows[:, 0].copy(), poses
+
+
+def read_pose_file(path: str | os.PathLike) -> tuple[np.ndarray | None, np.ndarray]:
+    """Read a TUM or KITTI file, told apart by the column count -> (stamps or None for KITTI, poses)."""
+    path = Path(path)
+    try:
+        with path.open() as fh:
+            first = next((ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")), "")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"cannot read pose file {path}: {exc.__class__.__name__}: {exc}") from None
+    width = len(first.split())
+    if width == 8:
+        return read_tum(path)
+    if width == 12:
+        return None, read_kitti_poses(path)
+    raise UserError(f"{path}: neither a TUM (8 columns) nor a KITTI (12 columns) pose file "
+                    f"(first line has {width} columns)")
+
+
+def _check_poses(poses: np.ndarray) -> np.ndarray:
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"poses must have shape (M, 4, 4), got {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise ValueError("poses contain non-finite values")
+    return poses
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write text to path via a temporary file in the same directory and os.replace."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def kitti_poses_text(poses: np.ndarray) -> str:
+    """KITTI pose-file text (3x4 row-major per line, shortest round-trip float repr)."""
+    rows = _check_poses(poses)[:, :3, :].reshape(-1, 12)
+    return "".join(" ".join(repr(v) for v in row.tolist()) + "\n" for row in rows)
+
+
+def write_kitti_poses(path: str | os.PathLike, poses: np.ndarray) -> None:
+    """Write (M, 4, 4) poses as a KITTI pose file, atomically."""
+    atomic_write_text(path, kitti_poses_text(poses))
+
+
+def write_tum(path: str | os.PathLike, stamps: np.ndarray, poses: np.ndarray) -> None:
+    """Write stamps (M,) seconds and (M, 4, 4) poses as a TUM trajectory, atomically.
+
+    Rotations are stored as unit quaternions (x, y, z, w) with w >= 0.
+    """
+    poses = _check_poses(poses)
+    stamps = np.asarray(stamps, dtype=np.float64).reshape(-1)
+    if len(stamps) != len(poses):
+        raise ValueError(f"{len(stamps)} stamps for {len(poses)} poses")
+    quats = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    quats[quats[:, 3] < 0] *= -1.0
+    rows = np.column_stack([stamps, poses[:, :3, 3], quats])
+    atomic_write_text(path, "".join(" ".join(repr(v) for v in row.tolist()) + "\n" for row in rows))
