@@ -14,7 +14,7 @@ $(STAMP): requirements.txt setup.py setup.cfg
 	touch $(STAMP)
 
 demo: venv
-	$(VENV)/bin/pointdifformer replay --out out/demo
+	$(VENV)/bin/pointdifformer replay --out out/demo --overwrite
 
 test: venv
 	$(PY) -m pytest -q test

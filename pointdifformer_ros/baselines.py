@@ -1,0 +1,148 @@
+"""Classic LiDAR odometry baselines for ``pointdifformer replay --baseline``.
+
+* ``icp``: scan-to-scan GICP (small_gicp) as a :class:`~pointdifformer_ros.pipeline.Registrar`, so
+  it runs through the same :class:`~pointdifformer_ros.pipeline.OdometryPipeline` as the model;
+  the pipeline's preprocessing does the range crop and a 0.5 m voxel grid (see
+  :func:`icp_pipeline_config`), small_gicp estimates covariances on the result.
+* ``kiss-icp``: KISS-ICP (pip ``kiss-icp``) is scan-to-map with its own preprocessing and motion
+  model, so it runs as its own odometry loop on the raw scans (:class:`KissIcpOdometry`);
+  its per-pair relative poses are what replay evaluates.
+
+Both run single-threaded by default: multithreaded reductions are not bit-reproducible, and
+replay promises the same numbers for the same input.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pointdifformer_ros.errors import ScanError
+from pointdifformer_ros.geometry import invert
+from pointdifformer_ros.pipeline import PipelineConfig, Registration
+from pointdifformer_ros.preprocess import PreprocessConfig
+
+BASELINES = ("icp", "kiss-icp")
+
+
+@dataclass(frozen=True)
+class IcpConfig:
+    """small_gicp scan-to-scan settings (metres). Chosen on the 16 real KITTI scans: 0.5 m voxels
+    and a 1 m correspondence gate match 0.25 m voxels in accuracy at half the time."""
+
+    registration_type: str = "GICP"  # or "PLANE_ICP" (point-to-plane), "ICP"
+    voxel_size: float = 0.5
+    max_correspondence_distance: float = 1.0
+    num_neighbors: int = 20  # for covariance / normal estimation
+    max_iterations: int = 20
+    max_points: int = 20000  # cap after voxelisation (an HDL-64E scan has ~10k 0.5 m voxels)
+    constant_velocity: bool = True  # start each alignment from the previous relative motion
+    num_threads: int = 1
+
+
+def icp_pipeline_config(config: IcpConfig = IcpConfig(), base: PreprocessConfig | None = None,
+                        seed: int = 0) -> PipelineConfig:
+    """Pipeline settings for the ICP baseline: the model's range crop, ICP's voxel grid.
+
+    The pipeline samples exactly ``num_points``; when a scan has fewer voxels it repeats points,
+    which small_gicp's voxel grid (the same grid) merges back, so nothing is double-counted.
+    """
+    base = base or PreprocessConfig()
+    pre = PreprocessConfig(min_range=base.min_range, max_range=base.max_range, voxel_size=config.voxel_size,
+                           num_points=config.max_points, min_points=base.min_points)
+    return PipelineConfig(preprocess=pre, seed=seed, max_time_gap=0.0, reset_on_backwards=False)
+
+
+class SmallGicpRegistrar:
+    """Scan-to-scan (G)ICP registrar. ``encode`` builds the small_gicp cloud + k-d tree once per
+    scan; ``register`` aligns the current scan to the previous one."""
+
+    name = "icp"
+
+    def __init__(self, config: IcpConfig = IcpConfig()):
+        import small_gicp  # optional dependency: imported only when the baseline is chosen
+
+        self._sg = small_gicp
+        self.config = config
+        self._guess = np.eye(4)
+
+    def encode(self, points: np.ndarray) -> object:
+        cloud, tree = self._sg.preprocess_points(
+            np.asarray(points, dtype=np.float64), downsampling_resolution=self.config.voxel_size,
+            num_neighbors=self.config.num_neighbors, num_threads=self.config.num_threads)
+        return cloud, tree
+
+    def register(self, previous: object, current: object) -> Registration:
+        (target, tree), (source, _) = previous, current
+        c = self.config
+        result = self._sg.align(target, source, tree, init_T_target_source=self._guess,
+                                registration_type=c.registration_type,
+                                max_correspondence_distance=c.max_correspondence_distance,
+                                num_threads=c.num_threads, max_iterations=c.max_iterations)
+        pose = np.asarray(result.T_target_source, dtype=np.float64)
+        valid = bool(np.all(np.isfinite(pose))) and result.num_inliers >= 3
+        if valid and c.constant_velocity:
+            self._guess = pose
+        quality = float(result.num_inliers) / max(source.size(), 1)
+        return Registration(pose[:3, :3], pose[:3, 3], min(quality, 1.0), valid)
+
+
+@dataclass(frozen=True)
+class KissConfig:
+    """KISS-ICP settings; everything else is KISS-ICP's own default (``load_config(None)``:
+    max range 100 m, voxel size max_range / 100)."""
+
+    max_range: float = 100.0
+    min_range: float = 0.0
+    deskew: bool | None = None  # None: deskew exactly when the scans carry per-point times
+    num_threads: int = 1
+
+
+class KissIcpOdometry:
+    """KISS-ICP as its own odometry loop: ``step(points, times)`` returns the current scan's pose
+    in the previous scan's frame (identity for the first scan)."""
+
+    name = "kiss-icp"
+
+    def __init__(self, config: KissConfig = KissConfig()):
+        self.config = config
+        self._odometry = None
+        self._deskew: bool | None = None
+
+    def reset(self) -> None:
+        self._odometry = None
+        self._deskew = None
+
+    def _start(self, has_times: bool) -> None:
+        from kiss_icp.config import load_config
+        from kiss_icp.kiss_icp import KissICP
+
+        cfg = load_config(None)
+        cfg.data.max_range = self.config.max_range
+        cfg.data.min_range = self.config.min_range
+        cfg.mapping.voxel_size = self.config.max_range / 100.0
+        self._deskew = has_times if self.config.deskew is None else bool(self.config.deskew)
+        cfg.data.deskew = self._deskew
+        cfg.registration.max_num_threads = self.config.num_threads
+        self._odometry = KissICP(config=cfg)
+
+    def step(self, points: np.ndarray, times: np.ndarray | None = None) -> np.ndarray:
+        """Register one raw scan (N, 3); times are per-point seconds (any offset), or None."""
+        points = np.asarray(points, dtype=np.float64)
+        finite = np.isfinite(points).all(axis=1)
+        if finite.sum() < 10:
+            raise ScanError(f"scan has {int(finite.sum())} finite points; KISS-ICP needs more")
+        if self._odometry is None:
+            self._start(times is not None)
+        odo = self._odometry
+        stamps = np.zeros(0)
+        if self._deskew and times is not None:
+            stamps = np.asarray(times, dtype=np.float64)[finite]
+            if np.ptp(stamps) <= 0:  # KISS-ICP divides by the time span
+                stamps = np.zeros(0)
+        before = odo.last_pose.copy()
+        odo.register_frame(points[finite], stamps)  # the first scan aligns to an empty map: identity
+        relative = invert(before) @ odo.last_pose
+        if not np.all(np.isfinite(relative)):
+            raise ScanError("KISS-ICP returned a non-finite pose")
+        return relative

@@ -1,0 +1,596 @@
+"""``pointdifformer replay``: run odometry on a recorded or simulated sequence and evaluate it.
+
+Every method sees the same scans (and the same perturbed scans, seeded per frame). The model and
+the ``icp`` baseline run through :class:`~pointdifformer_ros.pipeline.OdometryPipeline`, the
+exact code the ROS node runs; ``kiss-icp`` runs its own scan-to-map loop on the raw scans.
+Accuracy numbers are deterministic for a given input, model and seed; only the runtime keys
+(:data:`~pointdifformer_ros.metrics.TIMING_KEYS`) vary between runs.
+
+With no input the embedded demo runs: a fixed-seed simulated urban HDL-64E sequence (cached
+under the user cache directory), the shipped model and KISS-ICP beside it.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import textwrap
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Protocol
+
+import numpy as np
+
+from pointdifformer_ros import metrics
+from pointdifformer_ros.datasets.base import Frame, SequenceReader
+from pointdifformer_ros.errors import ScanError, UserError
+from pointdifformer_ros.pipeline import OdometryPipeline, PipelineConfig, Registrar
+from pointdifformer_ros.preprocess import PreprocessConfig
+from pointdifformer_ros.robustness import PAPER_CROP_BOX, PAPER_NOISE_SIGMAS, Perturbation, frame_rng
+
+MODEL_METHOD = "pointdifformer"
+# Scans excluded from runtime statistics: the first only encodes; the second is the first
+# registration, which pays one-off costs (lazy initialisation, allocator warm-up).
+WARMUP_SCANS = 2
+
+
+# ----------------------------------------------------------------------------------------------
+# Methods: one odometry step per scan, returning the scan's pose in the previous scan's frame.
+# ----------------------------------------------------------------------------------------------
+class OdometryMethod(Protocol):
+    name: str
+    cuda: bool
+
+    def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
+        """Relative motion (4, 4) of this scan (identity for the first); ScanError skips it."""
+
+
+class PipelineMethod:
+    """A Registrar run through the shared OdometryPipeline."""
+
+    def __init__(self, name: str, registrar: Registrar, config: PipelineConfig, cuda: bool = False):
+        self.name = name
+        self.cuda = cuda
+        self.pipeline = OdometryPipeline(registrar, config)
+
+    def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
+        result = self.pipeline.process(stamp, points)
+        if result.event is not None:  # replay disables resets; a reset would break the chain
+            raise ScanError(f"odometry reset: {result.event}")
+        return np.eye(4) if result.first else result.relative
+
+
+class KissMethod:
+    """KISS-ICP's own loop (scan-to-map, own preprocessing)."""
+
+    cuda = False
+
+    def __init__(self) -> None:
+        from pointdifformer_ros.baselines import KissIcpOdometry
+
+        self.name = "kiss-icp"
+        self.odometry = KissIcpOdometry()
+
+    def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
+        return self.odometry.step(points, times)
+
+
+def replay_pipeline_config(preprocess: PreprocessConfig | None = None, seed: int = 0) -> PipelineConfig:
+    """Offline replay never resets the chain: scans come in order, a gap is not a reason to lose
+    track (a skipped scan simply makes the next pair span two frames)."""
+    return PipelineConfig(preprocess=preprocess or PreprocessConfig(), seed=seed, max_time_gap=0.0,
+                          reset_on_backwards=False)
+
+
+@dataclass
+class MethodRun:
+    """What one method produced on one sequence."""
+
+    name: str
+    indices: list[int] = field(default_factory=list)  # reader indices of the frames it kept
+    stamps: list[float] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)  # world frame, anchored at the first GT pose
+    ms: list[float] = field(default_factory=list)  # per kept scan, wall time of the method's step
+    skipped: list[tuple[int, str]] = field(default_factory=list)
+    peak_mem_mb: float | None = None
+    gpu_peak_mem_mb: float | None = None
+
+
+def run_method(method: OdometryMethod, frames: Iterable[Frame], total: int | None = None,
+               perturbation: Perturbation = Perturbation(), seed: int = 0, first_index: int = 0,
+               progress: bool = True) -> tuple[MethodRun, list[np.ndarray]]:
+    """Run one method over frames. Returns its run and the ground-truth pose of every frame.
+
+    Frame i is perturbed with ``frame_rng(seed, first_index + i)``, so every method (and a run
+    with ``--start``) sees the same perturbed scan. Perturbation time is not counted.
+    """
+    from tqdm import tqdm
+
+    run = MethodRun(method.name)
+    gt: list[np.ndarray] = []
+    bar = tqdm(frames, total=total, desc=f"{method.name:>14}", unit="scan", disable=not progress,
+               dynamic_ncols=True, leave=True, file=sys.stderr)
+    with metrics.PeakMemory(cuda=method.cuda) as memory:
+        for i, frame in enumerate(bar):
+            if frame.pose is None:
+                raise UserError(f"frame {first_index + i} (stamp {frame.stamp:.9f}) has no ground-truth pose")
+            gt.append(np.asarray(frame.pose, dtype=np.float64))
+            points, times = frame.points, frame.time
+            if perturbation.active:
+                points, keep = perturbation.apply(points, frame_rng(seed, first_index + i))
+                times = None if times is None else times[keep]
+            t0 = time.perf_counter()
+            try:
+                relative = method.step(frame.stamp, points, times)
+            except ScanError as exc:
+                run.skipped.append((i, str(exc)))
+                continue
+            run.ms.append((time.perf_counter() - t0) * 1e3)
+            pose = gt[i] if not run.poses else run.poses[-1] @ relative
+            run.indices.append(i)
+            run.stamps.append(float(frame.stamp))
+            run.poses.append(pose)
+    bar.close()
+    run.peak_mem_mb, run.gpu_peak_mem_mb = memory.peak_mb, memory.gpu_peak_mb
+    return run, gt
+
+
+def evaluate_run(run: MethodRun, gt: list[np.ndarray]) -> dict[str, object]:
+    """metrics.json object of one method: the issue's keys, then extras."""
+    if len(run.poses) < 2:
+        raise UserError(f"{run.name}: fewer than 2 usable scans ({len(run.skipped)} skipped: "
+                        f"{run.skipped[0][1] if run.skipped else 'none'})")
+    gt_kept = np.stack([gt[i] for i in run.indices])
+    est = np.stack(run.poses)
+    acc = metrics.evaluate(gt_kept, est)
+    # steady state; a run too short for that keeps its last (registering) scan
+    steady = np.asarray(run.ms[WARMUP_SCANS:] if len(run.ms) > WARMUP_SCANS else run.ms[-1:])
+    out: dict[str, object] = {k: None for k in metrics.METRIC_KEYS}
+    out.update(acc)
+    out.update(metrics.runtime_stats(steady, run.peak_mem_mb))
+    if run.gpu_peak_mem_mb is not None:
+        out["gpu_peak_mem_mb"] = run.gpu_peak_mem_mb
+    out["skipped"] = len(run.skipped)
+    if run.skipped:
+        out["skipped_frames"] = [{"frame": i, "reason": r} for i, r in run.skipped]
+    return out
+
+
+def pair_errors_of(run: MethodRun, gt: list[np.ndarray]) -> metrics.PairErrors:
+    gt_kept = np.stack([gt[i] for i in run.indices])
+    return metrics.pair_errors(metrics.relative_motions(np.stack(run.poses)), metrics.relative_motions(gt_kept))
+
+
+def evaluate_registrar(registrar: Registrar, reader: SequenceReader, preprocess: PreprocessConfig | None = None,
+                       seed: int = 0, perturbation: Perturbation = Perturbation(),
+                       progress: bool = False) -> dict[str, object]:
+    """Metrics of one registrar on one sequence through the shared pipeline (for validation)."""
+    method = PipelineMethod(MODEL_METHOD, registrar, replay_pipeline_config(preprocess, seed))
+    run, gt = run_method(method, reader, len(reader), perturbation, seed, 0, progress)
+    return evaluate_run(run, gt)
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------
+def _crop_box(text: str) -> tuple[float, float, float, float]:
+    try:
+        box = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected XMIN,YMIN,XMAX,YMAX in metres, got {text!r}") from None
+    if len(box) != 4 or not (box[0] < box[2] and box[1] < box[3]):
+        raise argparse.ArgumentTypeError(f"expected XMIN,YMIN,XMAX,YMAX with XMIN<XMAX, YMIN<YMAX, got {text!r}")
+    return box  # type: ignore[return-value]
+
+
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    value = float(text)
+    if not (value >= 0.0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Run PointDifformer odometry (and baselines) on a bag, a KITTI or Boreas folder or a simulated "
+        "sequence and evaluate it against ground truth. With no INPUT, runs the embedded demo.")
+    parser.add_argument("input", nargs="?", help="bag (.bag/.mcap/.db3/rosbag2 folder), KITTI root or "
+                        "sequence folder, Boreas sequence folder; omit for the embedded demo")
+    src = parser.add_argument_group("input")
+    src.add_argument("--sequence", help="KITTI sequence id (default: the only one present)")
+    src.add_argument("--points-topic", help="PointCloud2 topic of a bag (default: the only one)")
+    src.add_argument("--gt-topic", help="ground-truth pose topic of a bag (Odometry/PoseStamped/...)")
+    src.add_argument("--gt-file", help="ground truth as a TUM or KITTI pose file (bags)")
+    src.add_argument("--start", type=int, default=0, help="first scan to use (default 0)")
+    src.add_argument("--limit", type=int, help="number of scans to use (default: all)")
+    met = parser.add_argument_group("methods")
+    met.add_argument("--model", help="model artifact (.pt2); default: the shipped model")
+    met.add_argument("--no-model", action="store_true", help="run only the --baseline methods")
+    met.add_argument("--device", default="cpu", help="torch device for the model: cpu (default), cuda or auto")
+    met.add_argument("--baseline", action="append", choices=("icp", "kiss-icp"), default=None,
+                     help="also run this baseline on the same scans (repeatable)")
+    per = parser.add_argument_group("robustness (the paper's perturbations, applied to every method)")
+    per.add_argument("--noise-sigma", type=_non_negative, default=0.0, metavar="S",
+                     help="Gaussian noise N(0, S) in metres on every coordinate")
+    per.add_argument("--crop-region", action="store_true",
+                     help="the paper's 3D shape perturbation: remove the 25 m x 15 m lower-left region of "
+                          "the 60 m x 30 m area (LiDAR x in [-30, -5), y in [-15, 0))")
+    per.add_argument("--crop-box", type=_crop_box, metavar="XMIN,YMIN,XMAX,YMAX",
+                     help="remove the points in this x/y box instead (metres, LiDAR frame)")
+    per.add_argument("--drop-rate", type=_probability, default=0.0, metavar="P",
+                     help="drop each point with probability P")
+    per.add_argument("--robustness", action="store_true",
+                     help=f"the paper's noise table: every method at sigma = "
+                          f"{', '.join(str(s) for s in PAPER_NOISE_SIGMAS)} m (writes robustness.json)")
+    out = parser.add_argument_group("output")
+    out.add_argument("--out", help="output directory (trajectories, metrics.json, plots)")
+    out.add_argument("--overwrite", action="store_true", help="replace an existing --out directory")
+    out.add_argument("--seed", type=int, default=0, help="seed for point sampling and perturbations")
+    out.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _open_input(args: argparse.Namespace) -> tuple[Callable[[], SequenceReader], dict[str, object]]:
+    from pointdifformer_ros.datasets import detect_kind, open_sequence
+
+    if args.input is None:
+        path = demo_sequence(progress=not args.no_progress)
+        kind = "demo"
+        options: dict[str, object] = {}
+    else:
+        path = Path(args.input)
+        kind = detect_kind(path)
+        options = {"sequence": args.sequence, "points_topic": args.points_topic, "gt_topic": args.gt_topic,
+                   "gt_file": args.gt_file}
+    if args.start < 0:
+        raise UserError(f"--start must be >= 0, got {args.start}")
+    if args.limit is not None and args.limit < 2:
+        raise UserError(f"--limit must be >= 2 (odometry needs pairs), got {args.limit}")
+
+    def factory() -> SequenceReader:
+        return open_sequence(path, start=args.start, limit=args.limit, **options)  # type: ignore[arg-type]
+
+    reader = factory()
+    if getattr(reader, "has_ground_truth", True) is False or getattr(reader, "poses", True) is None:
+        hint = " (pass --gt-topic or --gt-file)" if kind == "bag" else ""
+        raise UserError(f"{path} has no ground truth{hint}; replay evaluates against it")
+    if len(reader) < 2:
+        raise UserError(f"{path} has {len(reader)} scan(s) in the chosen range; replay needs at least 2")
+    name = (f"demo {DEMO_SIM['preset']} {DEMO_SIM['sensor']} seed {DEMO_SIM['seed']}" if kind == "demo"
+            else getattr(reader, "name", path.name))
+    info = {"path": str(path), "kind": kind, "name": name, "frames": len(reader),
+            "start": args.start, "limit": args.limit,
+            **{k: (None if v is None else str(v)) for k, v in options.items()}}
+    return factory, info
+
+
+def _method_names(args: argparse.Namespace) -> list[str]:
+    baselines = list(dict.fromkeys(args.baseline or []))
+    if args.input is None and args.baseline is None:
+        baselines = ["kiss-icp"]  # the demo shows the model beside KISS-ICP
+    names = ([] if args.no_model else [MODEL_METHOD]) + baselines
+    if not names:
+        raise UserError("nothing to run: --no-model without any --baseline")
+    return names
+
+
+def model_preprocess(registrar: object) -> PreprocessConfig:
+    """The preprocessing a model artifact expects: its metadata's ``preprocess`` (or the training
+    run's), with ``num_points`` forced to the N the artifact is specialised to."""
+    meta = getattr(registrar, "metadata", None) or {}
+    raw = meta.get("preprocess") or (meta.get("training") or {}).get("preprocess") or {}
+    names = {f.name for f in dataclasses.fields(PreprocessConfig)}
+    kwargs = {k: v for k, v in raw.items() if k in names} if isinstance(raw, dict) else {}
+    if getattr(registrar, "num_points", None):
+        kwargs["num_points"] = int(registrar.num_points)  # type: ignore[attr-defined]
+    return PreprocessConfig(**kwargs)
+
+
+def _load_model(args: argparse.Namespace) -> tuple[Registrar, PreprocessConfig, dict[str, object]]:
+    from pointdifformer_ros.model.runtime import load_registrar
+
+    registrar = load_registrar(args.model, args.device)
+    preprocess = model_preprocess(registrar)
+    info: dict[str, object] = {"path": str(getattr(registrar, "path", args.model or "shipped")),
+                               "device": getattr(registrar, "device", args.device),
+                               "preprocess": dataclasses.asdict(preprocess)}
+    meta = getattr(registrar, "metadata", None)
+    if isinstance(meta, dict):
+        info["metadata"] = meta
+    return registrar, preprocess, info
+
+
+def _jsonable(value: object) -> object:
+    """Plain-JSON copy: numpy scalars -> Python, NaN/Inf -> None, tuples -> lists."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if value is None or isinstance(value, (str, int, bool)):
+        return value
+    return str(value)
+
+
+def _check_out(args: argparse.Namespace) -> Path | None:
+    if args.out is None:
+        return None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a directory")
+    if out.exists() and not args.overwrite:
+        raise UserError(f"--out {out} already exists (pass --overwrite to replace it)")
+    if not out.parent.exists():
+        raise UserError(f"--out {out}: parent directory {out.parent} does not exist")
+    return out
+
+
+def _run_all(names: list[str], make: Callable[[str], OdometryMethod], factory: Callable[[], SequenceReader],
+             perturbation: Perturbation, args: argparse.Namespace) -> tuple[dict[str, MethodRun], list[np.ndarray]]:
+    runs: dict[str, MethodRun] = {}
+    gt: list[np.ndarray] = []
+    for name in names:
+        reader = factory()
+        run, gt = run_method(make(name), reader, len(reader), perturbation, args.seed, args.start,
+                             not args.no_progress)
+        runs[name] = run
+    return runs, gt
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.robustness and args.noise_sigma > 0:
+        raise UserError("--robustness sweeps the noise levels itself; drop --noise-sigma")
+    out = _check_out(args)
+    names = _method_names(args)
+    registrar, model_pre, model_info = (None, None, None)
+    if MODEL_METHOD in names:  # before the input: a missing model fails before a demo simulation
+        registrar, model_pre, model_info = _load_model(args)
+    factory, input_info = _open_input(args)
+    cuda = str(getattr(registrar, "device", args.device)).startswith("cuda")
+
+    def make(name: str) -> OdometryMethod:
+        if name == MODEL_METHOD:
+            return PipelineMethod(name, registrar, replay_pipeline_config(model_pre, args.seed), cuda=cuda)
+        if name == "icp":
+            from pointdifformer_ros.baselines import SmallGicpRegistrar, icp_pipeline_config
+
+            return PipelineMethod(name, SmallGicpRegistrar(), icp_pipeline_config(base=model_pre, seed=args.seed))
+        return KissMethod()
+
+    crop = args.crop_box or (PAPER_CROP_BOX if args.crop_region else None)
+    base = Perturbation(noise_sigma=args.noise_sigma, crop_box=crop, drop_rate=args.drop_rate)
+    header = {"input": {**input_info, "perturbation": base.describe(), "seed": args.seed}, "model": model_info}
+
+    if args.robustness:
+        return _run_robustness(names, make, factory, base, header, out, args)
+
+    runs, gt = _run_all(names, make, factory, base, args)
+    results = {name: evaluate_run(r, gt) for name, r in runs.items()}
+    doc = {"methods": results, **header}
+    print(format_table(results, title=_title(input_info, base)))
+    if out is not None:
+        _write_outputs(out, doc, runs, gt, input_info)
+        print(f"wrote {out}/ (metrics.json, trajectories, plots)")
+    return 0
+
+
+def _title(info: dict[str, object], perturbation: Perturbation) -> str:
+    first = int(info["start"])  # type: ignore[arg-type]
+    span = f"frames {first}-{first + int(info['frames']) - 1}"  # type: ignore[arg-type]
+    extra = ", ".join(f"{k}={v}" for k, v in perturbation.describe().items() if v)
+    return f"{info['name']} ({info['kind']}, {span}{', ' + extra if extra else ''})"
+
+
+def _run_robustness(names: list[str], make: Callable[[str], OdometryMethod], factory: Callable[[], SequenceReader],
+                    base: Perturbation, header: dict[str, object], out: Path | None,
+                    args: argparse.Namespace) -> int:
+    levels = []
+    for sigma in PAPER_NOISE_SIGMAS:
+        perturbation = Perturbation(noise_sigma=sigma, crop_box=base.crop_box, drop_rate=base.drop_rate)
+        runs, gt = _run_all(names, make, factory, perturbation, args)
+        levels.append({"noise_sigma": sigma, "methods": {n: evaluate_run(r, gt) for n, r in runs.items()}})
+    print(format_robustness_table(levels))
+    if out is not None:
+        doc = {"levels": levels, **header}
+        _atomic_dir(out, lambda tmp: _write_json(tmp / "robustness.json", doc))
+        print(f"wrote {out}/robustness.json")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# Output
+# ----------------------------------------------------------------------------------------------
+def _fmt(value: object, digits: int = 2, scale: float = 1.0) -> str:
+    if value is None:
+        return "-"
+    return f"{float(value) * scale:.{digits}f}"  # type: ignore[arg-type]
+
+
+def format_table(results: dict[str, dict[str, object]], title: str = "") -> str:
+    """Plain-text table: one row per method, with its runtime relative to the first method."""
+    cols = [("method", None, 0, 1), ("frames", "frames", 0, 1), ("t MAE", "rte_mae_cm", 2, 1),
+            ("t RMSE", "rte_rmse_cm", 2, 1), ("r MAE", "rre_mae_deg", 3, 1), ("r RMSE", "rre_rmse_deg", 3, 1),
+            ("RTE", "rte_norm_mae_cm", 2, 1), ("RRE", "rre_geodesic_mae_deg", 3, 1),
+            ("RR 5/2", "rr_5deg_2m", 1, 100), ("RR 1/.3", "rr_1deg_0p3m", 1, 100),
+            ("t_rel", "kitti_t_rel_pct", 2, 1), ("r_rel", "kitti_r_rel_deg_per_100m", 3, 1),
+            ("ATE", "ate_rmse_m", 3, 1), ("ms", "ms_per_scan_mean", 1, 1), ("p95", "ms_per_scan_p95", 1, 1),
+            ("Hz", "hz", 1, 1), ("MB", "peak_mem_mb", 0, 1), ("x time", None, 2, 1)]
+    ref = next(iter(results.values()), {}).get("ms_per_scan_mean")
+    rows = []
+    for name, m in results.items():
+        row = []
+        for label, key, digits, scale in cols:
+            if label == "method":
+                row.append(name)
+            elif label == "x time":
+                ms = m.get("ms_per_scan_mean")
+                row.append(_fmt(ms / ref if ms and ref else None, digits))  # type: ignore[operator]
+            else:
+                row.append(_fmt(m.get(key), digits, scale) if key != "frames" else str(m.get(key)))
+        rows.append(row)
+    header = [c[0] for c in cols]
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    name0 = next(iter(results), "")
+    legend = ("t/r: relative translation (cm) / rotation (deg) error per pair, per component as in the paper; "
+              "RTE/RRE: norms (cm / deg geodesic), MAE; RR: registration recall (%) at 5 deg & 2 m and 1 deg & 0.3 m; "
+              "t_rel (%) / r_rel (deg/100 m): KITTI devkit, 100-800 m segments; ATE (m) after SE(3) alignment; "
+              f"ms/p95/Hz: steady-state runtime per scan; MB: peak RSS; x time: runtime relative to {name0}")
+    parts = ([title] if title else []) + [line(header), line(["-" * w for w in widths])] + [line(r) for r in rows]
+    return "\n".join(parts + textwrap.wrap(legend, width=110))
+
+
+def format_robustness_table(levels: list[dict[str, object]]) -> str:
+    """The paper's noise table: per sigma and method, translation / rotation MAE and RMSE and RR."""
+    header = ["sigma (m)", "method", "t MAE cm", "t RMSE cm", "r MAE deg", "r RMSE deg", "RR 5/2 %"]
+    rows = []
+    for level in levels:
+        for name, m in level["methods"].items():  # type: ignore[union-attr]
+            rows.append([f"{level['noise_sigma']:g}", name, _fmt(m["rte_mae_cm"]), _fmt(m["rte_rmse_cm"]),
+                         _fmt(m["rre_mae_deg"], 3), _fmt(m["rre_rmse_deg"], 3), _fmt(m["rr_5deg_2m"], 1, 100)])
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    fmt = lambda cells: "  ".join(c.rjust(w) for c, w in zip(cells, widths))
+    return "\n".join([fmt(header), fmt(["-" * w for w in widths])] + [fmt(r) for r in rows])
+
+
+def _write_json(path: Path, doc: dict[str, object]) -> None:
+    path.write_text(json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n")
+
+
+def _atomic_dir(out: Path, fill: Callable[[Path], None]) -> None:
+    """Fill a temporary sibling directory, then move it to ``out`` (replacing an old one)."""
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        fill(tmp)
+        _publish_permissions(tmp)
+        if out.exists():
+            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+            os.replace(out, trash / out.name)
+            os.replace(tmp, out)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _publish_permissions(folder: Path) -> None:
+    """mkdtemp/mkstemp create private (0700/0600) entries; give the results the usual umask modes."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(folder, 0o777 & ~umask)
+    for entry in folder.iterdir():
+        if entry.is_file():
+            os.chmod(entry, 0o666 & ~umask)
+
+
+def trajectory_filenames(method: str) -> tuple[str, str]:
+    """(TUM, KITTI) file names of a method's trajectory in --out."""
+    prefix = "" if method == MODEL_METHOD else f"{method}_"
+    return f"{prefix}trajectory_tum.txt", f"{prefix}trajectory_kitti.txt"
+
+
+def _write_outputs(out: Path, doc: dict[str, object], runs: dict[str, MethodRun], gt: list[np.ndarray],
+                   input_info: dict[str, object]) -> None:
+    from pointdifformer_ros import plots
+    from pointdifformer_ros.datasets.poses import write_kitti_poses, write_tum
+
+    first = int(input_info["start"])  # type: ignore[arg-type]
+
+    def fill(tmp: Path) -> None:
+        for name, r in runs.items():
+            tum, kitti = trajectory_filenames(name)
+            write_tum(tmp / tum, np.asarray(r.stamps), np.stack(r.poses))
+            write_kitti_poses(tmp / kitti, np.stack(r.poses))
+        # ground truth of every frame a method kept (all frames unless one was skipped everywhere)
+        kept = sorted(set().union(*(r.indices for r in runs.values())))
+        stamp_of = {i: s for r in runs.values() for i, s in zip(r.indices, r.stamps)}
+        write_tum(tmp / "gt_trajectory_tum.txt", np.array([stamp_of[i] for i in kept]), np.stack([gt[i] for i in kept]))
+        write_kitti_poses(tmp / "gt_trajectory_kitti.txt", np.stack([gt[i] for i in kept]))
+        _write_json(tmp / "metrics.json", doc)
+        errors = {n: pair_errors_of(r, gt) for n, r in runs.items()}
+        frames = {n: np.asarray(r.indices[1:]) + first for n, r in runs.items()}
+        gt_all = np.stack(gt)
+        plots.plot_trajectories(tmp / "trajectory.png", gt_all, {n: np.stack(r.poses) for n, r in runs.items()})
+        plots.plot_error_distributions(tmp / "error_distribution.png", errors)
+        plots.plot_errors_over_time(tmp / "errors_over_time.png", frames, errors)
+
+    _atomic_dir(out, fill)
+
+
+# ----------------------------------------------------------------------------------------------
+# The embedded demo
+# ----------------------------------------------------------------------------------------------
+# A fixed-seed urban HDL-64E sequence on a random smooth trajectory (no ../shared data needed):
+# 200 scans, ~175 m, enough for the KITTI devkit's 100 m segments. Training must hold this seed out.
+DEMO_SIM = {"preset": "urban", "sensor": "hdl64", "frames": 200, "seed": 9001, "trajectory": "random"}
+
+
+def cache_root() -> Path:
+    """$POINTDIFFORMER_ROS_CACHE, else $XDG_CACHE_HOME/pointdifformer_ros, else ~/.cache/pointdifformer_ros."""
+    explicit = os.environ.get("POINTDIFFORMER_ROS_CACHE")
+    if explicit:
+        return Path(explicit)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "pointdifformer_ros"
+
+
+def _demo_key(config: dict[str, object]) -> str:
+    """Cache key: the sim config, the package version and the simulator's source, so a changed
+    simulator never serves a stale sequence."""
+    import hashlib
+
+    import pointdifformer_ros
+    from pointdifformer_ros import simulator
+
+    digest = hashlib.sha256(json.dumps({**config, "version": pointdifformer_ros.__version__},
+                                       sort_keys=True).encode())
+    for src in sorted(Path(simulator.__file__).parent.glob("*.py")):
+        digest.update(src.name.encode() + b"\0" + src.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def demo_sequence(progress: bool = True, config: dict[str, object] | None = None) -> Path:
+    """Path of the demo's KITTI-layout sequence, simulating it into the cache the first time."""
+    from pointdifformer_ros.simulator.simulate import SimConfig, write_simulation
+
+    config = dict(DEMO_SIM if config is None else config)
+    root = cache_root()
+    path = root / f"demo-{config['preset']}-{config['sensor']}-{_demo_key(config)}"
+    if (path / "sequences" / "00" / "velodyne").is_dir() and (path / "poses" / "00.txt").is_file():
+        return path
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create the cache directory {root}: {exc.strerror}") from None
+    print(f"simulating the demo sequence ({config['frames']} {config['sensor']} scans, once; cached in {path})",
+          file=sys.stderr)
+    tmp = Path(tempfile.mkdtemp(prefix=".demo-", suffix=".partial", dir=root))
+    try:
+        write_simulation(tmp, SimConfig(**config), "kitti", progress=progress)  # type: ignore[arg-type]
+        try:
+            os.replace(tmp, path)
+        except OSError:  # another run finished first: use its copy
+            if not (path / "poses" / "00.txt").is_file():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path

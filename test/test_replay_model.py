@@ -1,0 +1,90 @@
+"""The pointdifformer path of replay: model artifact -> shared OdometryPipeline -> metrics.
+
+Uses the shipped model when it exists; otherwise a seeded random-weight small model exported
+through the model helper's export API. That one tests plumbing only: its accuracy is meaningless.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pointdifformer_ros import cli, metrics, replay
+from pointdifformer_ros.datasets import open_sequence
+from pointdifformer_ros.datasets.kitti import write_kitti_sequence
+from pointdifformer_ros.model.runtime import load_registrar, shipped_model_path
+from pointdifformer_ros.pipeline import OdometryPipeline
+from test_replay_world import make_frames
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory) -> Path:
+    if shipped_model_path().is_file():
+        return shipped_model_path()
+    import torch
+
+    from pointdifformer_ros.model.config import ModelConfig
+    from pointdifformer_ros.model.export import export_model
+    from pointdifformer_ros.model.pointdifformer import PointDifformer
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("model") / "random_small_plumbing_only.pt2"
+    export_model(PointDifformer(ModelConfig.small()).eval(), path, weights="random")
+    return path
+
+
+@pytest.fixture(scope="module")
+def kitti_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("kitti")
+    write_kitti_sequence(root, make_frames(6))
+    return root
+
+
+def run_replay(args: list[object]) -> int:
+    return cli.main(["replay", *map(str, args), "--no-progress"])
+
+
+def test_model_row_files_and_model_info(model_path, kitti_root, tmp_path):
+    out = tmp_path / "out"
+    assert run_replay([kitti_root, "--model", model_path, "--baseline", "icp", "--out", out]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert list(doc["methods"]) == ["pointdifformer", "icp"]
+    m = doc["methods"]["pointdifformer"]
+    assert set(metrics.METRIC_KEYS) <= set(m) and m["frames"] + m["skipped"] == 6
+    reg = load_registrar(model_path)
+    assert doc["model"]["path"] == str(reg.path) and doc["model"]["device"] == "cpu"
+    assert doc["model"]["preprocess"]["num_points"] == reg.num_points
+    assert doc["model"]["metadata"]["num_points"] == reg.num_points
+    assert (out / "trajectory_tum.txt").is_file() and (out / "trajectory_kitti.txt").is_file()
+
+
+def test_replay_runs_exactly_the_shared_pipeline(model_path, kitti_root, tmp_path):
+    """The trajectory replay writes is the one OdometryPipeline gives with the model's preprocessing."""
+    out = tmp_path / "out"
+    assert run_replay([kitti_root, "--model", model_path, "--seed", 0, "--out", out]) == 0
+    written = np.loadtxt(out / "trajectory_kitti.txt").reshape(-1, 3, 4)
+    reg = load_registrar(model_path)
+    pipe = OdometryPipeline(reg, replay.replay_pipeline_config(replay.model_preprocess(reg), seed=0))
+    frames = list(open_sequence(kitti_root))
+    direct = np.stack([frames[0].pose @ pipe.process(f.stamp, f.points).pose for f in frames])
+    np.testing.assert_allclose(written, direct[:, :3, :], atol=1e-9)
+
+
+def test_model_replay_is_deterministic(model_path, kitti_root, tmp_path):
+    docs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        assert run_replay([kitti_root, "--model", model_path, "--noise-sigma", "0.05", "--out", out]) == 0
+        doc = json.loads((out / "metrics.json").read_text())
+        for key in metrics.TIMING_KEYS:
+            doc["methods"]["pointdifformer"].pop(key, None)
+        docs.append(doc)
+    assert docs[0] == docs[1]
+
+
+def test_missing_model_is_a_one_line_error(kitti_root, tmp_path, capsys):
+    assert run_replay([kitti_root, "--model", tmp_path / "nope.pt2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("pointdifformer replay: error:") and "nope.pt2" in err[0]
