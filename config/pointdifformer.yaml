@@ -1,0 +1,37 @@
+# Parameters of the PointDifformer odometry node (node name: pointdifformer).
+#   .venv/bin/odometry_node --ros-args --params-file config/pointdifformer.yaml -r points:=/points
+#   ros2 run pointdifformer_ros odometry_node --ros-args --params-file $(ros2 pkg prefix pointdifformer_ros)/share/pointdifformer_ros/config/pointdifformer.yaml
+# These are the node's built-in defaults (a test keeps them equal). All are read once at startup.
+pointdifformer:
+  ros__parameters:
+    model_path: ""              # exported model (.pt2); "" = the shipped model
+    device: auto                # cpu | cuda | auto (cuda when available)
+    # Preprocessing: the scan the model sees.
+    num_points: 1024            # points sampled per scan
+    min_range: 2.0              # m
+    max_range: 80.0             # m
+    voxel_size: 0.3             # m; 0 disables voxel downsampling
+    min_points: 100             # scans with fewer valid points are skipped
+    seed: 0                     # sampling seed, the same for every scan
+    # Frames (REP-105). odom_frame is base_frame at the first scan.
+    odom_frame: odom
+    base_frame: base_link
+    lidar_frame: ""             # "" = the cloud's header.frame_id
+    # Pose of the LiDAR in base_frame: [x, y, z, qx, qy, qz, qw] (floats, e.g. 0.0 not 0), as a
+    # static TF base_frame -> lidar_frame. [] = unset: identity when base_frame is the LiDAR frame,
+    # else looked up on TF (tf2_ros); with neither, the node warns and publishes nothing.
+    base_to_lidar: []
+    publish_tf: true            # odom_frame -> base_frame on /tf (when tf2_ros is importable)
+    invert_tf: false            # publish base_frame -> odom_frame instead
+    # Input.
+    qos_reliability: best_effort  # best_effort (SensorDataQoS; also matches reliable publishers) | reliable
+    queue_size: 2               # scans waiting for the model; when full the oldest is dropped
+    # Outputs.
+    path_length: 1000           # poses kept in ~/path; 0 disables ~/path
+    covariance_mode: quality    # quality (from the model's per-pair score) | constant
+    covariance_constant: 0.01   # diagonal pose variance when covariance_mode is constant
+    # Stamps.
+    max_time_gap: 1.0           # s; a larger forward jump resets the chain; 0 disables
+    reset_on_backwards: true    # a stamp going backwards resets the chain (false: skip that scan)
+    diagnostics_period: 5.0     # s between ~/diagnostics messages and log summaries
+    use_sim_time: false         # stamp diagnostics with /clock (bag playback with --clock)
