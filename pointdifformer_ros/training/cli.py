@@ -1,0 +1,99 @@
+"""``pointdifformer train``: train PointDifformer from a YAML config (alone or under torchrun).
+
+    pointdifformer train --config config/train_release.yaml --out runs/release
+    pointdifformer train --config ... --out runs/release --resume runs/release/checkpoints/last.pt --steps 20000
+    torchrun --nproc_per_node 2 -m pointdifformer_ros.cli train --config ... --out runs/ddp
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from pointdifformer_ros.errors import UserError
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {value}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, type=Path, help="training YAML (see config/train_release.yaml)")
+    parser.add_argument("--out", required=True, type=Path, help="run directory: checkpoints, logs, cache")
+    parser.add_argument("--resume", type=Path, help="continue from this checkpoint (model, optimiser, step, RNG)")
+    parser.add_argument("--init", type=Path, help="start a new run from these weights (num_points may differ)")
+    parser.add_argument("--steps", type=_positive_int, help="stop after this many optimiser steps in total")
+    parser.add_argument("--epochs", type=_positive_int, help="override train.epochs")
+    parser.add_argument("--batch-size", type=_positive_int, help="override train.batch_size (per process)")
+    parser.add_argument("--lr", type=_positive_float, help="override train.lr")
+    parser.add_argument("--workers", type=_non_negative_int, help="override train.num_workers (DataLoader)")
+    parser.add_argument("--num-points", type=_positive_int,
+                        help="override preprocess.num_points (N; e.g. with --init to fine-tune at another N)")
+    parser.add_argument("--seed", type=_non_negative_int, help="override the config's seed")
+    parser.add_argument("--cache", type=Path, help="override data.cache_dir (share a cache between runs)")
+    parser.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"), help="default: auto")
+    parser.add_argument("--threads", type=_positive_int, help="torch intra-op threads per process")
+    parser.add_argument("--prepare-only", action="store_true", help="build the data cache, then stop")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pointdifformer_ros.training.config import load_config, replace
+    from pointdifformer_ros.training.train import RunOptions, train
+
+    cfg = load_config(args.config)
+    cfg = replace(cfg, max_steps=args.steps, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                  num_workers=args.workers)
+    if args.seed is not None:
+        cfg = dataclasses.replace(cfg, seed=args.seed)
+    if args.num_points is not None:
+        model = {k: v for k, v in cfg.model.items() if k != "num_points"}  # N follows preprocess
+        cfg = dataclasses.replace(cfg, preprocess={**cfg.preprocess, "num_points": args.num_points}, model=model)
+    if args.cache is not None:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, cache_dir=str(args.cache.resolve())))
+    if args.resume is not None and not args.resume.is_file():
+        raise UserError(f"--resume {args.resume}: no such checkpoint")
+    if args.init is not None and not args.init.is_file():
+        raise UserError(f"--init {args.init}: no such checkpoint")
+    opts = RunOptions(out=args.out, resume=args.resume, device=args.device, threads=args.threads,
+                      progress=not args.no_progress, prepare_only=args.prepare_only, init=args.init)
+    result = train(cfg, opts)
+    if not result.main:  # under torchrun only rank 0 reports
+        return 0
+    if args.prepare_only:
+        print(f"data cache ready under {cfg.data.cache_dir or args.out / 'cache'}")
+        return 0
+    val = result.val or {}
+    line = f"trained {result.step} steps in {result.wall_s:.0f} s -> {args.out / 'checkpoints' / 'last.pt'}"
+    if val:
+        line += (f"; val RTE RMSE {val.get('rte_norm_rmse_cm', float('nan')):.2f} cm, "
+                 f"RRE RMSE {val.get('rre_geodesic_rmse_deg', float('nan')):.3f} deg, "
+                 f"recall(5deg,2m) {100 * (val.get('rr_5deg_2m') or 0):.1f} %")
+    print(line)
+    return 0

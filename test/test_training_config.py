@@ -1,0 +1,62 @@
+"""Training config: the release config is valid and held-out, configs round-trip, bad fields are named."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from pointdifformer_ros.errors import UserError
+from pointdifformer_ros.training.config import config_from_dict, load_config
+
+RELEASE = Path(__file__).resolve().parents[1] / "config" / "train_release.yaml"
+
+
+def test_release_config_is_valid_and_its_validation_is_held_out(trajectories_root, monkeypatch):
+    from pointdifformer_ros.simulator.trajectory import DATA_ENV, file_trajectory, parse_trajectory_spec
+
+    monkeypatch.setenv(DATA_ENV, str(trajectories_root.parent))
+    cfg = load_config(RELEASE)
+    assert len(cfg.data.train) >= 50 and {s.sim["preset"] for s in cfg.data.train} == {"urban", "highway", "corridor"}
+    assert all(s.sim["sensor"] == "hdl64" for s in cfg.data.train)
+    assert cfg.augment.noise.prob > 0 and cfg.augment.noise.sigma[1] >= 0.25
+    for s in cfg.data.train + cfg.data.val:
+        if s.kind == "sim" and s.sim["trajectory"] != "random":
+            kind, name, start = parse_trajectory_spec(s.sim["trajectory"])
+            file_trajectory(kind, name, start, s.sim["frames"])  # raises when a segment runs past the end
+    trajectories = lambda specs: {s.sim["trajectory"].rsplit(":", 1)[0] for s in specs  # noqa: E731
+                                  if s.kind == "sim" and s.sim["trajectory"] != "random"}
+    assert not trajectories(cfg.data.train) & trajectories(cfg.data.val)
+    seeds = [s.sim["seed"] for s in cfg.data.train + cfg.data.val if s.kind == "sim"]
+    assert len(seeds) == len(set(seeds))
+
+
+def test_config_round_trips_and_expands_segments(tmp_path):
+    raw = {"data": {"train": [{"sim": {"preset": "urban", "trajectory": "kitti:00", "frames": 10, "seed": 7,
+                                       "starts": [0, 100, 200]}},
+                              {"path": "rel/dir", "sequence": "00", "limit": 5}]},
+           "train": {"schedule": {"name": "cosine", "warmup_steps": 3}}}
+    cfg = config_from_dict(raw, base=tmp_path)
+    sims = cfg.data.train[:3]
+    assert [s.sim["trajectory"] for s in sims] == ["kitti:00:0", "kitti:00:100", "kitti:00:200"]
+    assert [s.sim["seed"] for s in sims] == [7, 8, 9]
+    assert cfg.data.train[3].path == str((tmp_path / "rel" / "dir").resolve())
+    assert config_from_dict(cfg.to_dict()) == cfg
+
+
+@pytest.mark.parametrize("raw, needle", [
+    ({"data": {"train": [{"path": "x"}], "variants": 0}}, "data.variants"),
+    ({"data": {"train": [{"path": "x"}], "gaps": [0]}}, "data.gaps"),
+    ({"data": {"train": [{"path": "x"}]}, "augment": {"dropout": {"prob": 1, "rate": [0.5, 0.2]}}},
+     "augment.dropout.rate"),
+    ({"data": {"train": [{"path": "x"}]}, "augment": {"nosie": {}}}, "unknown key 'nosie'"),
+    ({"data": {"train": [{"path": "x"}]}, "train": {"lr": "fast"}}, "train.lr: expected a number"),
+    ({"data": {"train": [{"sim": {"frames": 5, "preset": "moon"}}]}}, "data.train[0].sim: unknown preset"),
+    ({"data": {"train": [{"sim": {"frames": 5, "trajectory": "kitti:00:3", "starts": [1]}}]}}, "sim.starts"),
+    ({"data": {"train": [{"path": "x", "limit": 1}]}}, "data.train[0].limit"),
+    ({"seed": -1, "data": {"train": [{"path": "x"}]}}, "seed"),
+    ({"train": {}}, "missing section 'data'"),
+])
+def test_bad_fields_are_named(raw, needle):
+    with pytest.raises(UserError) as info:
+        config_from_dict(raw, source="cfg.yaml")
+    assert needle in str(info.value) and "\n" not in str(info.value)

@@ -1,0 +1,196 @@
+"""Training loop: seeded determinism, learning, exact resume, logs/checkpoints, CLI errors."""
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pointdifformer_ros.cli import main as cli_main
+from pointdifformer_ros.model.checkpoint import build_from_checkpoint, load_checkpoint
+from pointdifformer_ros.training.config import config_from_dict
+from pointdifformer_ros.training.train import RunOptions, lr_at, train
+from pointdifformer_ros.training.config import ScheduleConfig
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_training_data import write_synthetic_kitti  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("train_data")
+    write_synthetic_kitti(root / "train", frames=6, seed=0)
+    write_synthetic_kitti(root / "val", frames=4, seed=1)
+    return root
+
+
+def _config(root: Path, cache: Path, **train) -> dict:
+    return {
+        "seed": 3,
+        "model": {"preset": "small"},
+        "preprocess": {"num_points": 128},
+        "data": {"variants": 2, "gaps": [1, 2], "single_scan": {"ratio": 0.5}, "cache_dir": str(cache),
+                 "train": [{"path": str(root / "train"), "sequence": "00"}],
+                 "val": [{"path": str(root / "val"), "sequence": "00"}]},
+        "augment": {"noise": {"prob": 1.0, "sigma": [0.02, 0.05]}},
+        "train": {"batch_size": 2, "epochs": 2, "log_every": 1, **train},
+    }
+
+
+def _run(root, tmp_path, name, steps=None, resume=None, **train):
+    raw = _config(root, tmp_path / "cache", **train)
+    if steps is not None:
+        raw["train"]["max_steps"] = steps
+    cfg = config_from_dict(raw)
+    return train_run(cfg, tmp_path / name, resume)
+
+
+def train_run(cfg, out, resume=None):
+    return train(cfg, RunOptions(out=out, resume=resume, device="cpu", progress=False))
+
+
+def _params(module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def test_same_seed_same_losses_and_weights(data_root, tmp_path):
+    a = _run(data_root, tmp_path, "a", steps=5)
+    b = _run(data_root, tmp_path, "b", steps=5, num_workers=1)  # workers must not change the data
+    assert a.step == b.step == 5
+    assert a.losses == b.losses
+    pa, pb = _params(a.module), _params(b.module)
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+    raw = _config(data_root, tmp_path / "cache")
+    raw["seed"], raw["train"]["max_steps"] = 4, 5
+    c = train_run(config_from_dict(raw), tmp_path / "c")
+    assert c.losses != a.losses
+
+
+def test_resume_continues_exactly(data_root, tmp_path):
+    # 9 consecutive + 3 single-scan pairs / batch 2 = 6 steps per epoch: stop mid-epoch 1, resume into epoch 2
+    full = _run(data_root, tmp_path, "full", steps=9, checkpoint_every=4)
+    part = _run(data_root, tmp_path, "part", steps=4)
+    assert part.losses == full.losses[:4]
+    resumed = _run(data_root, tmp_path, "part", steps=9, resume=tmp_path / "part" / "checkpoints" / "last.pt")
+    assert resumed.losses == full.losses[4:]
+    pf, pr = _params(full.module), _params(resumed.module)
+    assert all(torch.equal(pf[k], pr[k]) for k in pf)
+    with open(tmp_path / "full" / "train_log.csv") as f:
+        rows_full = [r for r in csv.DictReader(f)]
+    with open(tmp_path / "part" / "train_log.csv") as f:
+        rows_part = [r for r in csv.DictReader(f)]
+    keep = ("step", "epoch", "loss", "lr", "grad_norm", "gamma_t", "eta_rt", "val_rte_rmse_cm")
+    assert [{k: r[k] for k in keep} for r in rows_part if r["loss"] or r["step"] != "4"] == \
+        [{k: r[k] for k in keep} for r in rows_full]
+    # the mid-epoch checkpoint holds the optimiser, the step and the RNG; the model part loads for export
+    ckpt = load_checkpoint(tmp_path / "full" / "checkpoints" / "last.pt")
+    assert ckpt["step"] == 9 and ckpt["extra"]["train_state"]["batch"] == 3 and ckpt["optimizer"]["state"]
+    model, loss = build_from_checkpoint(ckpt)
+    assert loss.eta_p.item() == pytest.approx(resumed.module.loss.eta_p.item())
+
+
+def test_loss_and_errors_decrease_on_a_handful_of_pairs(data_root, tmp_path):
+    raw = _config(data_root, tmp_path / "cache", max_steps=60, lr=2e-3, batch_size=4, epochs=100)
+    raw["data"]["gaps"] = [1]
+    raw["data"]["single_scan"] = {"ratio": 0.0}
+    raw["data"]["variants"] = 1
+    raw["data"]["val"] = [{"path": str(data_root / "train"), "sequence": "00"}]  # the same pairs
+    result = train_run(config_from_dict(raw), tmp_path / "fit")
+    first, last = np.mean(result.losses[:5]), np.mean(result.losses[-5:])
+    assert last < 0.6 * first, (first, last)
+    with open(tmp_path / "fit" / "train_log.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["loss"]]
+    t_err = [float(r["trans_err_m"]) for r in rows]
+    assert np.mean(t_err[-5:]) < 0.5 * np.mean(t_err[:5])
+    # the learnable loss weights really train
+    assert abs(float(rows[-1]["eta_p"])) > 1e-2 and abs(float(rows[-1]["gamma_t"])) > 1e-2
+    # validation (eval mode) beats predicting no motion, whose error is the ~0.8 m step itself
+    from test_training_data import synthetic_poses
+    from pointdifformer_ros.metrics import relative_motions
+
+    identity_cm = 100 * np.sqrt(np.mean(np.sum(relative_motions(synthetic_poses(6))[:, :3, 3] ** 2, axis=1)))
+    assert result.val["rte_norm_rmse_cm"] < 0.85 * identity_cm and result.val["rr_5deg_2m"] == 1.0
+
+
+def test_outputs_of_a_run(data_root, tmp_path):
+    result = _run(data_root, tmp_path, "run", val_every=4)  # 2 epochs x 6 steps
+    out = tmp_path / "run"
+    names = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert names == ["best.pt", "epoch_001.pt", "epoch_002.pt", "last.pt"]
+    # epoch ends (6, 12) and every 4 steps within an epoch (4, 8)
+    assert sorted(p.name for p in (out / "val").iterdir()) == [f"step_{k:07d}.json" for k in (4, 6, 8, 12)]
+    with open(out / "train_log.csv") as f:
+        rows = list(csv.DictReader(f))
+    val_rows = [r for r in rows if r["val_rte_rmse_cm"]]
+    assert [r["step"] for r in val_rows] == ["4", "6", "8", "12"] and all(float(r["val_rr_5deg_2m"]) >= 0 for r in val_rows)
+    assert len([r for r in rows if r["loss"]]) == 12 and result.step == 12
+    assert list(result.val["per_source"]) == ["val:00"] and result.val["pairs"] == 3
+    assert (out / "summary.json").is_file() and (out / "config.yaml").is_file()
+    # refusing to overwrite a run, through the CLI: one line, exit 2
+    rc = cli_main(["train", "--config", str(out / "config.yaml"), "--out", str(out), "--no-progress"])
+    assert rc == 2
+
+
+def test_lr_schedules():
+    base = 1e-3
+    assert lr_at(0, 100, base, ScheduleConfig("constant")) == base
+    warm = ScheduleConfig("cosine", warmup_steps=10, min_lr=1e-5)
+    assert lr_at(0, 100, base, warm) == pytest.approx(base / 10)
+    assert lr_at(9, 100, base, warm) == pytest.approx(base)
+    assert lr_at(100, 100, base, warm) == pytest.approx(1e-5)
+    assert lr_at(55, 100, base, warm) == pytest.approx(1e-5 + 0.5 * (base - 1e-5))
+    step = ScheduleConfig("step", step_size=10, gamma=0.5)
+    assert lr_at(25, 100, base, step) == pytest.approx(base / 4)
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("data: {train: []}", "data.train: needs at least one source"),
+    ("data: {train: [{path: nowhere}]}", "does not exist"),
+    ("train: {batch_size: 0}\ndata: {train: [{path: x}]}", "train.batch_size"),
+    ("model: {preset: huge}\ndata: {train: [{path: x}]}", "model.preset"),
+    ("model: {widht: 3}\ndata: {train: [{path: x}]}", "widht"),
+    ("data: [unclosed", "invalid YAML"),
+])
+def test_bad_config_is_one_line_exit_2(tmp_path, text, needle):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text(text)
+    proc = subprocess.run([sys.executable, "-m", "pointdifformer_ros.cli", "train", "--config", str(cfg),
+                           "--out", str(tmp_path / "run"), "--no-progress"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and lines[0].startswith("pointdifformer train: error:"), lines
+
+
+def test_resume_from_a_non_training_checkpoint_is_a_user_error(data_root, tmp_path):
+    from pointdifformer_ros.errors import UserError
+
+    bogus = tmp_path / "bogus.pt"
+    bogus.write_bytes(b"not a checkpoint")
+    with pytest.raises(UserError, match="cannot be read"):
+        _run(data_root, tmp_path, "r", steps=1, resume=bogus)
+
+
+def test_init_starts_a_new_run_from_weights_at_another_n(data_root, tmp_path):
+    from pointdifformer_ros.errors import UserError
+
+    first = _run(data_root, tmp_path, "first", steps=3)
+    ckpt = tmp_path / "first" / "checkpoints" / "last.pt"
+    raw = _config(data_root, tmp_path / "cache", max_steps=1, lr=1e-12)
+    raw["preprocess"]["num_points"] = 96
+    cfg = config_from_dict(raw)
+    fine = train(cfg, RunOptions(out=tmp_path / "fine", init=ckpt, device="cpu", progress=False))
+    assert fine.step == 1  # a new run, not a resume
+    assert fine.module.model.config.num_points == 96
+    a, b = first.module.state_dict(), fine.module.state_dict()
+    for k in a:
+        if a[k].is_floating_point() and "running" not in k:
+            torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-8, msg=k)
+    raw["model"]["feature_dim"] = 48
+    raw["model"]["d_model"] = 96
+    with pytest.raises(UserError, match="differs from this config's in .*feature_dim"):
+        train(config_from_dict(raw), RunOptions(out=tmp_path / "bad", init=ckpt, device="cpu", progress=False))
