@@ -1,0 +1,192 @@
+"""The shipped model file: one PT2 archive with the exported ``encode`` and ``register`` programs
+and a JSON metadata record (N, K, config, versions, training data summary).
+
+The float32 pair ("encode", "register") is always present and exact; a second pair
+("encode_bfloat16", "register_bfloat16") runs the attention blocks in bfloat16, ~3x faster on CPUs
+with AMX/AVX512-BF16 (same weights). ``precision="auto"`` picks it on such CPUs.
+
+Loading never unpickles: before ``load_pt2`` runs, the archive is opened as a plain zip and rejected
+unless every weight and constant is stored as raw tensor bytes (no pickled payloads, no custom or
+opaque objects) and the sample-input records are empty (torch would otherwise fall back to
+``torch.load(weights_only=False)`` on them). Nothing here imports the model classes.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from torch.export import ExportedProgram
+
+from pointdifformer_ros.errors import UserError
+
+FORMAT = "pointdifformer-model-1"
+PRECISIONS = ("float32", "bfloat16")
+METADATA_FILE = "metadata.json"
+ENCODE_OUTPUTS = ("feat", "self_att", "cross_q", "cross_k", "cross_v")
+REGISTER_OUTPUTS = ("rotation", "translation", "quality", "valid")
+
+
+def program_names(precision: str) -> tuple[str, str]:
+    """Archive names of the (encode, register) programs of one precision."""
+    suffix = "" if precision == "float32" else f"_{precision}"
+    return f"encode{suffix}", f"register{suffix}"
+
+
+def cpu_has_bf16() -> bool:
+    """True when the CPU has native bfloat16 matrix units (AMX or AVX512-BF16)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+@dataclass
+class ModelArtifact:
+    """A loaded artifact: the two callables (graph modules) of one precision, and the metadata."""
+
+    encode: Callable[..., tuple[torch.Tensor, ...]]
+    register: Callable[..., tuple[torch.Tensor, ...]]
+    metadata: dict[str, Any]
+    path: Path
+    precision: str
+
+
+def write_artifact(path: str | Path, programs: dict[str, tuple[ExportedProgram, ExportedProgram]],
+                   metadata: dict[str, Any]) -> Path:
+    """Package {precision: (encode, register)} and the metadata atomically into ``path`` (.pt2)."""
+    from torch.export.pt2_archive._package import package_pt2
+
+    path = Path(path)
+    if path.suffix != ".pt2":
+        raise UserError(f"model file {path}: the name must end in .pt2")
+    if "float32" not in programs or not set(programs) <= set(PRECISIONS):
+        raise ValueError(f"write_artifact: need float32 programs, optional bfloat16; got {sorted(programs)}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"format": FORMAT, "encode_outputs": list(ENCODE_OUTPUTS), "register_outputs": list(REGISTER_OUTPUTS),
+            "precisions": [p for p in PRECISIONS if p in programs], **metadata}
+    named = {}
+    for precision, eps in programs.items():
+        for name, ep in zip(program_names(precision), eps):
+            # example inputs would be stored as a pickle; the loader refuses those
+            ep.example_inputs = None
+            named[name] = ep
+    fd, tmp = tempfile.mkstemp(prefix=".pointdifformer-", suffix=".pt2", dir=path.parent)
+    os.close(fd)
+    try:
+        package_pt2(tmp, exported_programs=named, extra_files={METADATA_FILE: json.dumps(meta, indent=1, default=str)})
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_metadata(path: str | Path) -> dict[str, Any]:
+    """Validate the archive (see module docstring) and return its metadata, without loading programs."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"model file {path}: no such file")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = {_strip_root(n): n for n in zf.namelist()}
+            present = {n[len("models/"):-len(".json")] for n in names if n.startswith("models/") and n.endswith(".json")}
+            known = {name for p in PRECISIONS for name in program_names(p)}
+            if present - known:
+                raise UserError(f"model file {path}: unexpected programs {sorted(present - known)}")
+            wanted = set(program_names("float32")) | {n for p in PRECISIONS[1:] for n in program_names(p)
+                                                       if set(program_names(p)) & present}
+            for prog in sorted(wanted):
+                for what, key in (("program", f"models/{prog}.json"),
+                                  ("weights", f"data/weights/{prog}_weights_config.json"),
+                                  ("constants", f"data/constants/{prog}_constants_config.json")):
+                    if key not in names:
+                        raise UserError(f"model file {path}: missing the {prog} {what} ({key})")
+                _check_payloads(path, prog, json.loads(zf.read(names[f"data/weights/{prog}_weights_config.json"])))
+                _check_payloads(path, prog, json.loads(zf.read(names[f"data/constants/{prog}_constants_config.json"])))
+                sample = names.get(f"data/sample_inputs/{prog}.pt")
+                if sample is not None and zf.getinfo(sample).file_size:
+                    raise UserError(f"model file {path}: {prog} carries pickled sample inputs; refusing to load")
+            for key in names:
+                if key.startswith(("data/aotinductor/", "data/executorch/", "xl_model_weights/")):
+                    raise UserError(f"model file {path}: unsupported payload {key}")
+            if f"extra/{METADATA_FILE}" not in names:
+                raise UserError(f"model file {path}: no {METADATA_FILE}; not a PointDifformer model")
+            meta = json.loads(zf.read(names[f"extra/{METADATA_FILE}"]))
+    except (zipfile.BadZipFile, OSError, KeyError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"model file {path}: corrupt or not a .pt2 archive ({type(exc).__name__}: {exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise UserError(f"model file {path}: format {found!r}, expected {FORMAT!r}")
+    for key in ("num_points", "k", "hks_channels", "config"):
+        if key not in meta:
+            raise UserError(f"model file {path}: metadata lacks {key!r}")
+    return meta
+
+
+def load_artifact(path: str | Path, device: str = "cpu", precision: str = "auto") -> ModelArtifact:
+    """Validate, then load the programs of ``precision`` as callables on ``device`` ("cpu" or "cuda").
+
+    precision "auto": bfloat16 when the file has it, the device is the CPU and the CPU has bf16 units.
+    """
+    from torch.export.pt2_archive._package import load_pt2
+
+    path = Path(path)
+    meta = read_metadata(path)
+    available = meta.get("precisions", ["float32"])
+    if precision == "auto":
+        precision = "bfloat16" if "bfloat16" in available and device == "cpu" and cpu_has_bf16() else "float32"
+    if precision not in available:
+        raise UserError(f"model file {path}: has no {precision} programs (has {', '.join(available)})")
+    try:
+        contents = load_pt2(os.fspath(path))
+    except Exception as exc:
+        raise UserError(f"model file {path}: cannot be loaded ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
+    programs = contents.exported_programs
+    encode_name, register_name = program_names(precision)
+    if encode_name not in programs or register_name not in programs:
+        raise UserError(f"model file {path}: programs {sorted(programs)} lack {encode_name}/{register_name}")
+    _check_signature(path, programs[encode_name], meta)
+    modules = []
+    for name in (encode_name, register_name):
+        ep = programs[name]
+        if device != "cpu":
+            from torch.export.passes import move_to_device_pass
+
+            ep = move_to_device_pass(ep, device)
+        modules.append(ep.module())
+    return ModelArtifact(modules[0], modules[1], meta, path, precision)
+
+
+def _strip_root(name: str) -> str:
+    """Zip member name without the archive's top folder (named after the file when written)."""
+    return name.split("/", 1)[1] if "/" in name else name
+
+
+def _check_payloads(path: Path, prog: str, config: Any) -> None:
+    entries = config.get("config") if isinstance(config, dict) else None
+    if not isinstance(entries, dict):
+        raise UserError(f"model file {path}: {prog} payload config is malformed")
+    for fqn, entry in entries.items():
+        if not isinstance(entry, dict) or entry.get("use_pickle", True):
+            raise UserError(f"model file {path}: {prog} stores {fqn!r} as a pickle; refusing to load")
+        name = str(entry.get("path_name", ""))
+        if not name.startswith(("weight_", "tensor_")):
+            raise UserError(f"model file {path}: {prog} stores {fqn!r} as {name!r} (only raw tensors are allowed)")
+
+
+def _check_signature(path: Path, ep: ExportedProgram, meta: dict[str, Any]) -> None:
+    """The encode program's input shapes must agree with the metadata (N, HKS channels)."""
+    user = [spec.arg.name for spec in ep.graph_signature.input_specs if spec.kind.name == "USER_INPUT"]
+    shapes = {node.name: tuple(node.meta["val"].shape) for node in ep.graph.nodes
+              if node.op == "placeholder" and node.name in user}
+    got = [shapes[n] for n in user]
+    want = [(1, meta["num_points"], 3), (1, meta["num_points"], meta["hks_channels"])]
+    if got != want:
+        raise UserError(f"model file {path}: encode program takes {got}, metadata says {want}")

@@ -1,0 +1,115 @@
+"""Run an exported model in the odometry pipeline: ``load_registrar(path) -> ModelRegistrar``.
+
+Only the artifact (programs + metadata) and the numpy HKS are needed; the model classes are not
+imported. Each scan is encoded once (HKS + encode program) and the result cached by the caller.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pointdifformer_ros.errors import ScanError, UserError
+from pointdifformer_ros.model.artifact import load_artifact
+from pointdifformer_ros.model.config import HKSConfig
+from pointdifformer_ros.model.hks import heat_kernel_signature
+from pointdifformer_ros.pipeline import Registration
+
+
+def shipped_model_path() -> Path:
+    """Where the package's trained model lives (pointdifformer_ros/models/pointdifformer.pt2)."""
+    return Path(__file__).resolve().parents[1] / "models" / "pointdifformer.pt2"
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device not in ("cpu", "cuda"):
+        raise UserError(f"device {device!r}: expected cpu, cuda or auto")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise UserError("device cuda requested but torch sees no CUDA device")
+    return device
+
+
+@dataclass
+class EncodedScan:
+    """A scan's cached encoding: its points and the encode program's outputs (batch 1)."""
+
+    points: torch.Tensor
+    features: tuple[torch.Tensor, ...]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class ModelRegistrar:
+    """pipeline.Registrar backed by an exported PointDifformer artifact."""
+
+    def __init__(self, path: str | Path, device: str = "cpu", precision: str = "auto"):
+        self.device = resolve_device(device)
+        artifact = load_artifact(path, self.device, precision)
+        self.path = artifact.path
+        self.precision = artifact.precision
+        self.metadata: dict[str, Any] = artifact.metadata
+        self.num_points: int = int(self.metadata["num_points"])
+        self.hks_config = HKSConfig(**self.metadata["config"]["hks"])
+        self._encode = artifact.encode
+        self._register = artifact.register
+        self.last_timings_ms: dict[str, float] = {}
+
+    def encode(self, points: np.ndarray) -> EncodedScan:
+        """HKS + encode program for one preprocessed scan (num_points, 3) float32."""
+        points = np.asarray(points)
+        if points.shape != (self.num_points, 3):
+            raise UserError(f"model {self.path.name} expects ({self.num_points}, 3) points, got {points.shape}; "
+                            f"set preprocess.num_points to {self.num_points}")
+        if not np.isfinite(points).all():
+            raise ScanError("scan has non-finite coordinates after preprocessing")
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        t0 = time.perf_counter()
+        hks = heat_kernel_signature(points, self.hks_config)
+        t1 = time.perf_counter()
+        pts = torch.from_numpy(points).unsqueeze(0).to(self.device)
+        with torch.inference_mode():
+            feats = tuple(self._encode(pts, torch.from_numpy(hks).unsqueeze(0).to(self.device)))
+        self._sync()
+        t2 = time.perf_counter()
+        timings = {"hks": (t1 - t0) * 1e3, "network": (t2 - t1) * 1e3}
+        self.last_timings_ms = dict(timings)
+        return EncodedScan(pts, feats, timings)
+
+    def register(self, previous: EncodedScan, current: EncodedScan) -> Registration:
+        """Pose of the current scan in the previous scan's frame (p_prev = R p_cur + t)."""
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            rot, trans, quality, valid = self._register(current.points, *current.features,
+                                                        previous.points, *previous.features)
+        rot = rot[0].double().cpu().numpy()
+        trans = trans[0].double().cpu().numpy()
+        q = float(quality[0])
+        ok = bool(valid[0]) and np.isfinite(rot).all() and np.isfinite(trans).all() and np.isfinite(q)
+        self.last_timings_ms = {"register": (time.perf_counter() - t0) * 1e3}
+        if not ok:
+            return Registration(np.eye(3), np.zeros(3), 0.0, False)
+        return Registration(rot, trans, float(np.clip(q, 0.0, 1.0)), True)
+
+    def _sync(self) -> None:
+        if self.device == "cuda":
+            torch.cuda.synchronize()
+
+
+def load_registrar(path: str | Path | None = None, device: str = "cpu", precision: str = "auto") -> ModelRegistrar:
+    """A Registrar for the artifact at ``path`` (None: the shipped model).
+
+    device: "cpu", "cuda" or "auto". precision: "auto" (bfloat16 attention on CPUs with bf16 units when
+    the file has it, else float32), "float32" (exact) or "bfloat16".
+    """
+    if precision not in ("auto", "float32", "bfloat16"):
+        raise UserError(f"precision {precision!r}: expected auto, float32 or bfloat16")
+    if path is None:
+        path = shipped_model_path()
+        if not path.is_file():
+            raise UserError(f"no model at {path}; train one with `pointdifformer train` or pass --model")
+    return ModelRegistrar(path, device, precision)
