@@ -107,6 +107,22 @@ def test_parity_on_real_kitti_scans_full_size(kitti_root, tmp_path):
     _assert_parity(model, registrar, scans[1], scans[0])
 
 
+def test_artifact_stores_each_weight_once(exported, tmp_path):
+    model, path = exported
+    with zipfile.ZipFile(path) as zf:
+        infos = zf.infolist()
+        assert {i.filename.split("/", 1)[0] for i in infos} == {"pointdifformer"}  # not the temp file's name
+        payloads = [i for i in infos if "/data/weights/weight_" in i.filename]
+        blobs = [zf.read(i) for i in payloads]
+    assert len(set(blobs)) == len(blobs)
+    # all four programs resolve to one float32 copy of the state dict (bf16 programs cast in-graph);
+    # equal tensors (fresh LayerNorm weights, zero biases) are stored once too
+    state = {(t.dtype, t.contiguous().numpy().tobytes()) for t in model.state_dict().values()}
+    assert sorted(blobs) == sorted(data for _, data in state)
+    again = export_model(model, tmp_path / "again.pt2", training={"pairs": 3})
+    assert again.read_bytes() == path.read_bytes()  # deterministic, whatever the file is called
+
+
 def test_artifact_loads_without_model_classes(exported):
     _, path = exported
     code = ("import sys, numpy as np\n"

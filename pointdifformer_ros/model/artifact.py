@@ -3,7 +3,9 @@ and a JSON metadata record (N, K, config, versions, training data summary).
 
 The float32 pair ("encode", "register") is always present and exact; a second pair
 ("encode_bfloat16", "register_bfloat16") runs the attention blocks in bfloat16, ~3x faster on CPUs
-with AMX/AVX512-BF16 (same weights). ``precision="auto"`` picks it on such CPUs.
+with AMX/AVX512-BF16. ``precision="auto"`` picks it on such CPUs. All four programs use the same
+float32 parameters, and the file stores each distinct payload once (~1 x the state dict, plus the
+graphs); its top folder is always ARCHIVE_ROOT, so an export is byte-for-byte reproducible.
 
 Loading never unpickles: before ``load_pt2`` runs, the archive is opened as a plain zip and rejected
 unless every weight and constant is stored as raw tensor bytes (no pickled payloads, no custom or
@@ -12,6 +14,8 @@ opaque objects) and the sample-input records are empty (torch would otherwise fa
 """
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import os
 import tempfile
@@ -28,6 +32,9 @@ from pointdifformer_ros.errors import UserError
 FORMAT = "pointdifformer-model-1"
 PRECISIONS = ("float32", "bfloat16")
 METADATA_FILE = "metadata.json"
+ARCHIVE_ROOT = "pointdifformer"  # the zip's top folder
+PAYLOAD_DIRS = ("data/weights/", "data/constants/")
+_WRITER_RECORDS = {".data/version", ".data/serialization_id", "byteorder"}  # written by PyTorchFileWriter itself
 ENCODE_OUTPUTS = ("feat", "self_att", "cross_q", "cross_k", "cross_v")
 REGISTER_OUTPUTS = ("rotation", "translation", "quality", "valid")
 
@@ -77,15 +84,73 @@ def write_artifact(path: str | Path, programs: dict[str, tuple[ExportedProgram, 
             # example inputs would be stored as a pickle; the loader refuses those
             ep.example_inputs = None
             named[name] = ep
-    fd, tmp = tempfile.mkstemp(prefix=".pointdifformer-", suffix=".pt2", dir=path.parent)
-    os.close(fd)
-    try:
-        package_pt2(tmp, exported_programs=named, extra_files={METADATA_FILE: json.dumps(meta, indent=1, default=str)})
+    buffer = io.BytesIO()
+    package_pt2(buffer, exported_programs=named, extra_files={METADATA_FILE: json.dumps(meta, indent=1, default=str)})
+    # written under a fixed file name so that the zip's top folder (named after the file) is always
+    # ARCHIVE_ROOT, whatever the target is called
+    with tempfile.TemporaryDirectory(prefix=".pointdifformer-", dir=path.parent) as tmpdir:
+        tmp = Path(tmpdir) / f"{ARCHIVE_ROOT}.pt2"
+        _write_deduplicated(buffer, tmp)
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
+
+
+def _write_deduplicated(packaged: io.BytesIO, dst: Path) -> None:
+    """Copy a package_pt2 archive to ``dst``, storing each distinct weight/constant payload once.
+
+    package_pt2 writes every program's full state dict separately, so the four programs (which share
+    byte-identical float32 parameters) would hold four copies. Payload files with the same bytes and
+    dtype are merged here and the programs' payload configs are pointed at the one copy; load_pt2
+    resolves each program's tensors through its config, so nothing else changes.
+    """
+    from torch.export.pt2_archive._package import PT2ArchiveWriter
+
+    with zipfile.ZipFile(packaged) as zf:
+        members = {_strip_root(n): n for n in zf.namelist()}
+        configs = {key: json.loads(zf.read(name)) for key, name in members.items()
+                   if key.startswith(PAYLOAD_DIRS) and key.endswith("_config.json")}
+        dtypes: dict[str, set[str]] = {}
+        for key, config in configs.items():
+            folder = key.rsplit("/", 1)[0] + "/"
+            for fqn, entry in config["config"].items():
+                if entry.get("use_pickle") or entry.get("tensor_meta") is None:
+                    raise ValueError(f"write_artifact: {key} stores {fqn!r} as a pickle; load_artifact would refuse it")
+                dtypes.setdefault(folder + entry["path_name"], set()).add(str(entry["tensor_meta"]["dtype"]))
+        renamed: dict[str, str] = {}  # payload member -> the member holding its bytes in dst
+        kept: dict[tuple[str, str, tuple[str, ...]], str] = {}
+        counts: dict[str, int] = {}
+        payloads: list[tuple[str, bytes]] = []
+        for key in sorted(dtypes, key=_natural_key):
+            data = zf.read(members[key])
+            folder, name = key.rsplit("/", 1)
+            identity = (folder, hashlib.sha256(data).hexdigest(), tuple(sorted(dtypes[key])))
+            if identity not in kept:
+                prefix = name.rstrip("0123456789")
+                index = counts.get(folder + "/" + prefix, 0)
+                counts[folder + "/" + prefix] = index + 1
+                kept[identity] = f"{folder}/{prefix}{index}"
+                payloads.append((kept[identity], data))
+            renamed[key] = kept[identity]
+        with PT2ArchiveWriter(os.fspath(dst)) as writer:
+            for key, data in payloads:
+                writer.write_bytes(key, data)
+            for key, name in members.items():
+                if key in dtypes or key in _WRITER_RECORDS:
+                    continue  # payloads are written above; the zip writer adds its own records
+                if key in configs:
+                    config = configs[key]
+                    folder = key.rsplit("/", 1)[0] + "/"
+                    for entry in config["config"].values():
+                        entry["path_name"] = renamed[folder + entry["path_name"]].rsplit("/", 1)[1]
+                    writer.write_string(key, json.dumps(config))
+                else:
+                    writer.write_bytes(key, zf.read(name))
+
+
+def _natural_key(name: str) -> tuple[str, int]:
+    """Sort weight_2 before weight_10 (stable payload numbering)."""
+    stem = name.rstrip("0123456789")
+    return stem, int(name[len(stem):] or -1)
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
@@ -165,7 +230,7 @@ def load_artifact(path: str | Path, device: str = "cpu", precision: str = "auto"
 
 
 def _strip_root(name: str) -> str:
-    """Zip member name without the archive's top folder (named after the file when written)."""
+    """Zip member name without the archive's top folder (ARCHIVE_ROOT; older files: the file's name)."""
     return name.split("/", 1)[1] if "/" in name else name
 
 

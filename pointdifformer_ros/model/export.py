@@ -94,16 +94,13 @@ def export_model(model: PointDifformer, out: str | Path, num_points: int | None 
 def with_precision(model: PointDifformer, precision: str) -> PointDifformer:
     """An eval-mode copy of ``model`` set up for ``precision`` (the caller's model is left untouched).
 
-    For bfloat16 the attention blocks' linear layers are stored in bf16, so autocast need not cast
-    their weights on every call (LayerNorms stay float32, as autocast computes them in float32).
+    The parameters stay float32 for every precision: autocast casts the attention weights to bf16
+    inside the bfloat16 programs (a few ms per scan at most, not resolvable in ``bench``), so all
+    programs hold byte-identical weights that the artifact stores once (stored bf16 copies of the
+    attention weights would add 6 MB and push the released file over 20 MB).
     """
     model = copy.deepcopy(model).eval()
     model.attention_dtype = PRECISIONS[precision]
-    if model.attention_dtype is not None:
-        for block in (model.self_attention, model.cross_attention):
-            for module in block.modules():
-                if isinstance(module, nn.Linear):
-                    module.to(model.attention_dtype)
     return model
 
 
