@@ -7,7 +7,7 @@ pointdifformer:
     model_path: ""              # exported model (.pt2); "" = the shipped model
     device: auto                # cpu | cuda | auto (cuda when available)
     # Preprocessing: the scan the model sees.
-    num_points: 1024            # points sampled per scan
+    num_points: 512             # points sampled per scan; must equal the model's N (shipped: 512)
     min_range: 2.0              # m
     max_range: 80.0             # m
     voxel_size: 0.3             # m; 0 disables voxel downsampling

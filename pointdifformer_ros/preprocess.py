@@ -19,7 +19,7 @@ class PreprocessConfig:
     min_range: float = 2.0
     max_range: float = 80.0
     voxel_size: float = 0.3
-    num_points: int = 1024
+    num_points: int = 512  # the shipped model's N (models/MODEL_CARD.md)
     min_points: int = 100
 
     def __post_init__(self) -> None:

@@ -30,7 +30,7 @@ def reference_voxel(points: np.ndarray, voxel: float) -> np.ndarray:
 
 def test_config_defaults_and_validation():
     cfg = PreprocessConfig()
-    assert (cfg.min_range, cfg.max_range, cfg.voxel_size, cfg.num_points, cfg.min_points) == (2.0, 80.0, 0.3, 1024, 100)
+    assert (cfg.min_range, cfg.max_range, cfg.voxel_size, cfg.num_points, cfg.min_points) == (2.0, 80.0, 0.3, 512, 100)
     assert PreprocessConfig(voxel_size=0).voxel_size == 0
 
 
@@ -133,7 +133,7 @@ def synthetic_scan(n: int = 20000, seed: int = 0) -> np.ndarray:
 
 def test_preprocess_shape_determinism_and_range():
     pts = synthetic_scan()
-    cfg = PreprocessConfig()
+    cfg = PreprocessConfig(num_points=1024)
     out = preprocess(pts, cfg, seed=0)
     assert out.shape == (1024, 3) and out.dtype == np.float32 and out.flags.c_contiguous
     np.testing.assert_array_equal(out, preprocess(pts, cfg, seed=0))
@@ -175,7 +175,7 @@ def test_preprocess_below_min_points_raises():
 
 def test_preprocess_real_kitti_scan(kitti_root):
     scan = np.fromfile(kitti_root / "sequences" / "00" / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
-    cfg = PreprocessConfig()
+    cfg = PreprocessConfig(num_points=1024)
     out = preprocess(scan, cfg, seed=0)  # (N, 4) input: intensity column ignored
     assert out.shape == (1024, 3)
     np.testing.assert_array_equal(out, preprocess(scan[:, :3].copy(), cfg, seed=0))
