@@ -14,6 +14,7 @@ $(STAMP): requirements.txt setup.py setup.cfg
 	touch $(STAMP)
 
 demo: venv
+	mkdir -p out
 	$(VENV)/bin/pointdifformer replay --out out/demo --overwrite
 
 test: venv

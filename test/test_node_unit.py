@@ -26,6 +26,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from pointdifformer_ros import node as node_module  # noqa: E402
 from pointdifformer_ros.errors import ScanError, UserError  # noqa: E402
 from pointdifformer_ros.geometry import invert, make_pose, rotation_from_quaternion  # noqa: E402
+from pointdifformer_ros.preprocess import PreprocessConfig  # noqa: E402
 from pointdifformer_ros.node import (PARAMETER_NAMES, PARAMETERS, LatestQueue, NodeSettings,  # noqa: E402
                                      OdometryNode, _WarnLimiter)
 from pointdifformer_ros.pipeline import Registration, covariance_from_quality  # noqa: E402
@@ -206,7 +207,7 @@ def test_quaternion_close_to_unit_is_normalised():
 def test_model_point_count_must_match_num_points(ros):
     registrar = ScriptedRegistrar()
     registrar.num_points = 128  # what an exported model reports
-    with pytest.raises(UserError, match="num_points is 1024 but the model expects 128 points per scan"):
+    with pytest.raises(UserError, match=f"num_points is {PreprocessConfig().num_points} but the model expects 128 points per scan"):
         _node(ros, registrar)
     _node(ros, registrar, num_points=128).destroy_node()
 
