@@ -37,6 +37,12 @@ data:
     pitch_deg: [0.0, 5.0]
     yaw_deg: [0.0, 30.0]
   cache_workers: 2
+  # against a learned motion prior: the step-3000 model trained without these predicted ~1 m forward
+  # whatever the motion (see MODEL_CARD.md); half the consecutive pairs are used backwards and half of
+  # all pairs are turned by a random yaw, so "forward about 1 m" is no longer a good guess
+  reverse_prob: 0.5
+  pair_yaw_prob: 0.5
+  pair_yaw_deg: 180.0
   train:
     # urban, KITTI-like streets (the bar is measured on urban): 32 segments
     - sim: {preset: urban, sensor: hdl64, trajectory: "kitti:00", frames: 40, seed: 1000,
@@ -77,8 +83,8 @@ augment:                     # applied to the raw scan before preprocessing, per
 train:
   batch_size: 1              # on CPU, B = 1 gives the most pairs/s (larger edge tensors fall out of cache)
   epochs: 2
-  max_steps: 7000            # ~45 min at N = 512 on 2 idle cores (~0.37 s/step); a GPU run can raise it
-  lr: 5.0e-4                 # the paper uses 1e-4 for 50 epochs; a ~1.5-epoch budget learns faster at 5e-4
+  max_steps: 10000           # ~80 min at N = 512 on 2 idle cores (~0.45 s/step); a GPU run can raise it
+  lr: 2.0e-4                 # the paper uses 1e-4 for 50 epochs; 5e-4 made validation swing (55/82/28/63 cm)
   schedule: {name: cosine, warmup_steps: 200, min_lr: 1.0e-5}
   grad_clip: 1.0
   num_workers: 0             # items are precomputed: loading costs ~1 ms, a worker process would only compete
@@ -87,3 +93,9 @@ train:
   log_every: 25
   val_batch_size: 8
   keep_epoch_checkpoints: false
+
+loss:                        # ground-truth correspondence terms beside the paper's L_total (model/loss.py):
+  matching_weight: 1.0       # cross-entropy of the correspondence attention against the true neighbours
+  matching_sigma: 0.5        # m; target weights exp(-d^2 / sigma^2) over reference points
+  matching_radius: 1.5       # m; source points with no reference point this close are left out
+  virtual_weight: 1.0        # |R_gt x_i + t_gt - y^x_i|: the soft correspondences themselves

@@ -104,6 +104,28 @@ def test_consecutive_pairs_follow_ref_equals_r_src_plus_t():
     assert ds[0]["translation"][0] > 1.0
 
 
+def test_reversed_and_turned_pairs_stay_consistent_and_remove_the_forward_prior():
+    world = np.random.default_rng(4).uniform(-20, 20, (64, 3))
+    seq = _cached_from_points(world, synthetic_poses(6, step=1.3, yaw_rate_deg=4.0))
+    ds = tdata.PairDataset([seq], gaps=(1, 2), train=True, reverse_prob=0.5, pair_yaw_prob=0.5, pair_yaw_deg=180.0)
+    forward, headings = [], []
+    for epoch in range(40):
+        for i in range(len(ds)):
+            item = ds[epoch * len(ds) + i]
+            r, t = item["rotation"].double().numpy(), item["translation"].double().numpy()
+            np.testing.assert_allclose(item["src_points"].double().numpy() @ r.T + t,
+                                       item["ref_points"].double().numpy(), atol=5e-4)
+            np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-6)
+            forward.append(t[0])
+            headings.append(np.degrees(np.arctan2(t[1], t[0])))
+    forward, headings = np.array(forward), np.array(headings)
+    assert 0.3 < np.mean(forward > 0) < 0.7  # as many backward as forward motions
+    assert abs(np.mean(forward)) < 0.3  # plain pairs: +1.3 m or +2.6 m, always forward
+    assert np.histogram(headings, bins=8, range=(-180, 180))[0].min() > 0  # every direction occurs
+    plain = tdata.PairDataset([seq], gaps=(1, 2), train=True)
+    assert all(plain[i]["translation"][0] > 1.0 for i in range(len(plain)))
+
+
 def test_single_scan_pairs_use_paper_ranges_and_are_consistent():
     world = np.random.default_rng(2).uniform(-20, 20, (64, 3))
     seq = _cached_from_points(world, synthetic_poses(4), variants=1)

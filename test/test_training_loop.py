@@ -34,10 +34,12 @@ def _config(root: Path, cache: Path, **train) -> dict:
         "model": {"preset": "small"},
         "preprocess": {"num_points": 128},
         "data": {"variants": 2, "gaps": [1, 2], "single_scan": {"ratio": 0.5}, "cache_dir": str(cache),
+                 "reverse_prob": 0.5, "pair_yaw_prob": 0.5,
                  "train": [{"path": str(root / "train"), "sequence": "00"}],
                  "val": [{"path": str(root / "val"), "sequence": "00"}]},
         "augment": {"noise": {"prob": 1.0, "sigma": [0.02, 0.05]}},
         "train": {"batch_size": 2, "epochs": 2, "log_every": 1, **train},
+        "loss": {"matching_weight": 1.0, "virtual_weight": 1.0},
     }
 
 
@@ -98,6 +100,7 @@ def test_loss_and_errors_decrease_on_a_handful_of_pairs(data_root, tmp_path):
     raw["data"]["gaps"] = [1]
     raw["data"]["single_scan"] = {"ratio": 0.0}
     raw["data"]["variants"] = 1
+    raw["data"]["reverse_prob"] = raw["data"]["pair_yaw_prob"] = 0.0
     raw["data"]["val"] = [{"path": str(data_root / "train"), "sequence": "00"}]  # the same pairs
     result = train_run(config_from_dict(raw), tmp_path / "fit")
     first, last = np.mean(result.losses[:5]), np.mean(result.losses[-5:])
@@ -154,6 +157,9 @@ def test_lr_schedules():
     ("model: {preset: huge}\ndata: {train: [{path: x}]}", "model.preset"),
     ("model: {widht: 3}\ndata: {train: [{path: x}]}", "widht"),
     ("data: [unclosed", "invalid YAML"),
+    ("loss: {matching_sigma: 0}\ndata: {train: [{path: x}]}", "loss.matching_sigma"),
+    ("loss: {match_weight: 1}\ndata: {train: [{path: x}]}", "match_weight"),
+    ("data: {reverse_prob: 2, train: [{path: x}]}", "data.reverse_prob"),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, text, needle):
     cfg = tmp_path / "bad.yaml"

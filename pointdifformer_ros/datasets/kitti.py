@@ -16,7 +16,8 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from pointdifformer_ros.datasets.base import Frame
-from pointdifformer_ros.datasets.poses import atomic_write_text, kitti_poses_text, read_kitti_poses
+from pointdifformer_ros.atomic import atomic_write_text
+from pointdifformer_ros.datasets.poses import kitti_poses_text, read_kitti_poses
 from pointdifformer_ros.errors import UserError
 
 _POINT_BYTES = 16  # float32 x, y, z, reflectance

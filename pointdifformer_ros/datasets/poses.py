@@ -9,12 +9,12 @@ are the ones ``evo`` reads (``file_interface.read_tum_trajectory_file`` /
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pointdifformer_ros.atomic import atomic_write_text
 from pointdifformer_ros.errors import UserError
 
 
@@ -94,20 +94,6 @@ def _check_poses(poses: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(poses)):
         raise ValueError("poses contain non-finite values")
     return poses
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write text to path via a temporary file in the same directory and os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def kitti_poses_text(poses: np.ndarray) -> str:

@@ -1,14 +1,13 @@
 """Training checkpoints: plain dicts of tensors and JSON-able values, saved atomically, loaded with weights_only."""
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from pointdifformer_ros.atomic import atomic_write
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.model.config import ModelConfig
 from pointdifformer_ros.model.loss import PointDifformerLoss
@@ -34,15 +33,7 @@ def save_checkpoint(path: str | Path, model: PointDifformer, loss: PointDifforme
         "step": int(step),
         "extra": dict(extra or {}),
     }
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(ckpt, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda f: torch.save(ckpt, f))
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:

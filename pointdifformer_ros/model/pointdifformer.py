@@ -107,7 +107,8 @@ class PointDifformer(nn.Module):
         """Pose of src in ref's frame from two encodings.
 
         Returns rotation [B,3,3], translation [B,3], quality [B] in [0,1], valid [B] bool, and for the
-        loss: src_corr [B,K',3] (x_i), ref_corr [B,K',3] (y^x_i), weight [B,K'] (covariance weights).
+        loss: src_corr [B,K',3] (x_i), ref_corr [B,K',3] (y^x_i), weight [B,K'] (covariance weights),
+        logits [B,N,M] (the full correspondence attention logits).
         """
         f_x, s_x, q_x, k_x, v_x = src_encoded
         f_y, s_y, q_y, k_y, v_y = ref_encoded
@@ -123,7 +124,8 @@ class PointDifformer(nn.Module):
         quality = (w_cov * inlier).sum(-1) / w_cov.sum(-1).clamp_min(1e-12)
         quality = torch.where(valid, quality.clamp(0.0, 1.0), torch.zeros_like(quality))
         return {"rotation": rotation, "translation": translation, "quality": quality, "valid": valid,
-                "src_corr": corr.src, "ref_corr": corr.ref, "weight": w_cov}
+                "src_corr": corr.src, "ref_corr": corr.ref, "weight": w_cov,
+                "logits": corr.logits}
 
     def forward(self, src_points: torch.Tensor, src_hks: torch.Tensor, ref_points: torch.Tensor,
                 ref_hks: torch.Tensor) -> dict[str, torch.Tensor]:

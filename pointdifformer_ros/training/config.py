@@ -31,6 +31,7 @@ from typing import Any
 import yaml
 
 from pointdifformer_ros.errors import UserError
+from pointdifformer_ros.model.loss import CorrespondenceLossConfig
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,12 @@ class DataConfig:
     single_scan: SingleScanConfig = field(default_factory=SingleScanConfig)
     cache_workers: int = 1  # processes that build the cache (HKS is the expensive part)
     cache_seed: int = 0  # seeds the augmented variants; part of the cache key
+    # Pair-level augmentation against a learned motion prior (training only): a consecutive pair is
+    # used backwards (src = the earlier scan) with probability reverse_prob, and both scans of a pair
+    # are turned by one yaw in U[-pair_yaw_deg, pair_yaw_deg] with probability pair_yaw_prob.
+    reverse_prob: float = 0.0
+    pair_yaw_prob: float = 0.0
+    pair_yaw_deg: float = 180.0
 
 
 @dataclass(frozen=True)
@@ -159,6 +166,7 @@ class TrainConfig:
     preprocess: dict[str, Any] = field(default_factory=dict)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     train: OptimConfig = field(default_factory=OptimConfig)
+    loss: CorrespondenceLossConfig = field(default_factory=CorrespondenceLossConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (YAML/JSON-safe), the inverse of :func:`config_from_dict`."""
@@ -362,6 +370,11 @@ def _validate(cfg: TrainConfig, source: str) -> None:
         raise _fail(f"{source}: data.gaps", "must be a non-empty list of frame gaps >= 1")
     if d.single_scan.ratio < 0:
         raise _fail(f"{source}: data.single_scan.ratio", "must be >= 0")
+    for name in ("reverse_prob", "pair_yaw_prob"):
+        if not 0.0 <= getattr(d, name) <= 1.0:
+            raise _fail(f"{source}: data.{name}", f"must be in [0, 1], got {getattr(d, name)}")
+    if not 0.0 <= d.pair_yaw_deg <= 180.0:
+        raise _fail(f"{source}: data.pair_yaw_deg", f"must be in [0, 180], got {d.pair_yaw_deg}")
     if d.cache_workers < 1:
         raise _fail(f"{source}: data.cache_workers", "must be >= 1")
     for name, aug in (("noise", a.noise), ("crop", a.crop), ("dropout", a.dropout), ("rain", a.rain)):
@@ -389,13 +402,17 @@ def _validate(cfg: TrainConfig, source: str) -> None:
     _positive(t.schedule.step_size, f"{source}: train.schedule.step_size")
     _positive(t.schedule.gamma, f"{source}: train.schedule.gamma")
     _positive(t.schedule.min_lr, f"{source}: train.schedule.min_lr", allow_zero=True)
+    for name in ("matching_weight", "virtual_weight"):
+        _positive(getattr(cfg.loss, name), f"{source}: loss.{name}", allow_zero=True)
+    for name in ("matching_sigma", "matching_radius"):
+        _positive(getattr(cfg.loss, name), f"{source}: loss.{name}")
 
 
 def config_from_dict(raw: Any, source: str = "config", base: Path | None = None) -> TrainConfig:
     """Parse and validate a config mapping; ``source`` names it in errors, ``base`` anchors relative paths."""
     base = base or Path.cwd()
     raw = dict(_mapping(raw, source))
-    known = {"seed", "model", "preprocess", "data", "augment", "train"}
+    known = {"seed", "model", "preprocess", "data", "augment", "train", "loss"}
     unknown = sorted(set(raw) - known)
     if unknown:
         raise _fail(source, f"unknown section {unknown[0]!r} (known: {', '.join(sorted(known))})")
@@ -428,6 +445,7 @@ def config_from_dict(raw: Any, source: str = "config", base: Path | None = None)
         preprocess=dict(_mapping(raw.get("preprocess"), f"{source}: preprocess")),
         augment=augment(raw.get("augment"), f"{source}: augment"),
         train=optim(raw.get("train"), f"{source}: train"),
+        loss=_build(CorrespondenceLossConfig, raw.get("loss"), f"{source}: loss"),
     )
     _validate(cfg, source)
     return cfg

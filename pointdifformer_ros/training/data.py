@@ -34,6 +34,7 @@ import torch
 from scipy.spatial.transform import Rotation
 from torch.utils.data import Dataset, Sampler
 
+from pointdifformer_ros.atomic import atomic_write
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.geometry import invert
 from pointdifformer_ros.training.augment import augment_scan
@@ -134,16 +135,6 @@ def _as_plain(obj: Any) -> Any:
     return obj
 
 
-def _atomic_save(path: Path, save: Callable[[Any], None]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            save(f)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _cache_dir_for(root: Path, spec: SourceSpec, key: str) -> Path:
     safe = re.sub(r"[^A-Za-z0-9._-]+", "_", spec.name).strip("_")[:60] or "source"
     return root / f"{safe}-{key}"
@@ -192,7 +183,7 @@ def build_cache(spec: SourceSpec, processor: ScanProcessor, root: Path, *, worke
     parts.mkdir(parents=True, exist_ok=True)
 
     def store(index: int, record: dict[str, Any]) -> None:
-        _atomic_save(parts / f"{index:06d}.npz", lambda f: np.savez(f, **record))
+        atomic_write(parts / f"{index:06d}.npz", lambda f: np.savez(f, **record))
 
     pool = _make_pool(workers)
     pending: dict[cf.Future, int] = {}
@@ -262,9 +253,9 @@ def _consolidate(path: Path, parts: Path, count: int) -> None:
     outs.clear()  # unmap before renaming
     for k in names:
         os.replace(path / f".{k}.npy.tmp", path / f"{k}.npy")
-    _atomic_save(path / "poses.npy", lambda f: np.save(f, poses))
-    _atomic_save(path / "stamps.npy", lambda f: np.save(f, stamps))
-    _atomic_save(path / "done.json", lambda f: f.write(json.dumps({"frames": count}).encode()))
+    atomic_write(path / "poses.npy", lambda f: np.save(f, poses))
+    atomic_write(path / "stamps.npy", lambda f: np.save(f, stamps))
+    atomic_write(path / "done.json", lambda f: f.write(json.dumps({"frames": count}).encode()))
     shutil.rmtree(parts)
 
 
@@ -299,14 +290,17 @@ class PairDataset(Dataset):
     """Scan pairs from cached sequences. Item ``k`` of the sampler encodes (epoch, index).
 
     ``train=False`` gives the fixed validation pairs: consecutive scans, clean variant 0.
+    ``reverse_prob`` and ``pair_yaw_prob``/``pair_yaw_deg``: see DataConfig (training pairs only).
     """
 
     def __init__(self, sequences: list[CachedSequence], *, gaps: Iterable[int] = (1,),
                  single_scan: SingleScanConfig | None = None, seed: int = 0, train: bool = True,
-                 max_pairs: int | None = None):
+                 max_pairs: int | None = None, reverse_prob: float = 0.0, pair_yaw_prob: float = 0.0,
+                 pair_yaw_deg: float = 180.0):
         self.sequences = sequences
         self.seed = seed
         self.train = train
+        self.reverse_prob, self.pair_yaw_prob, self.pair_yaw_deg = reverse_prob, pair_yaw_prob, pair_yaw_deg
         self.single_scan = single_scan or SingleScanConfig()
         offsets = np.cumsum([0] + [len(s) for s in sequences])
         self._offsets = offsets
@@ -337,6 +331,8 @@ class PairDataset(Dataset):
             si, ref_i, src_i = (int(x) for x in self.pairs[index])
             seq = self.sequences[si]
             v_ref, v_src = (rng.integers(self.variants, size=2) if self.train else (0, 0))
+            if self.train and rng.random() < self.reverse_prob:
+                ref_i, src_i = src_i, ref_i
             rel = invert(seq.poses[ref_i]) @ seq.poses[src_i]
             rotation, translation = rel[:3, :3], rel[:3, 3]
             src_pts = seq.points[src_i, v_src]
@@ -352,10 +348,18 @@ class PairDataset(Dataset):
             # ref = R src + t  <=>  src = R^T (ref - t)
             src_pts = (np.asarray(seq.points[ref_i, v_src], dtype=np.float64) - translation) @ rotation
             src_hks = seq.hks[ref_i, v_src]
+        ref_pts = seq.points[ref_i, v_ref]
+        if self.train and rng.random() < self.pair_yaw_prob:
+            # both scans turned by Q about the sensor's z axis: Q ref = (Q R Q^T) (Q src) + Q t; the HKS
+            # is invariant under rigid motion
+            q = Rotation.from_euler("z", rng.uniform(-self.pair_yaw_deg, self.pair_yaw_deg), degrees=True).as_matrix()
+            src_pts = np.asarray(src_pts, dtype=np.float64) @ q.T
+            ref_pts = np.asarray(ref_pts, dtype=np.float64) @ q.T
+            rotation, translation = q @ rotation @ q.T, q @ translation
         return {
             "src_points": torch.as_tensor(np.array(src_pts, dtype=np.float32)),  # copies: the cache is read-only
             "src_hks": torch.as_tensor(np.array(src_hks, dtype=np.float32)),
-            "ref_points": torch.as_tensor(np.array(seq.points[ref_i, v_ref], dtype=np.float32)),
+            "ref_points": torch.as_tensor(np.array(ref_pts, dtype=np.float32)),
             "ref_hks": torch.as_tensor(np.array(seq.hks[ref_i, v_ref], dtype=np.float32)),
             "rotation": torch.as_tensor(rotation, dtype=torch.float32),
             "translation": torch.as_tensor(translation, dtype=torch.float32),

@@ -12,6 +12,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from pointdifformer_ros.atomic import atomic_write_text
+
 
 class CsvLog:
     """Append-only CSV with a fixed header; on resume, rows after the resumed step are dropped."""
@@ -29,9 +31,7 @@ class CsvLog:
         writer = csv.DictWriter(buf, fieldnames=self.columns)
         writer.writeheader()
         writer.writerows(rows)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(buf.getvalue())
-        os.replace(tmp, path)
+        atomic_write_text(path, buf.getvalue())
         self._file = open(path, "a", newline="")
         self._writer = csv.DictWriter(self._file, fieldnames=self.columns, extrasaction="ignore")
 
@@ -52,9 +52,7 @@ def _fmt(value: Any) -> str:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
 
 
 def _json_default(obj: Any) -> Any:

@@ -46,7 +46,7 @@ from pointdifformer_ros.training.logs import CsvLog, hardware, progress_bar, wri
 from pointdifformer_ros.training.validation import VAL_KEYS, IndexedDataset, val_score, validate
 
 # Loss-module logs averaged per logged interval (train_log.csv columns).
-PART_KEYS = ("point", "rt", "trans_err_m", "rot_err_deg", "valid_frac")
+PART_KEYS = ("point", "rt", "match", "virtual", "trans_err_m", "rot_err_deg", "valid_frac")
 @dataclass
 class RunOptions:
     """How to run (not what to train): output, resume, hardware, display."""
@@ -128,13 +128,13 @@ def preprocess_config(cfg: TrainConfig, mcfg: Any) -> Any:
 class TrainModule(nn.Module):
     """Model and loss in one module, so DDP keeps the learnable loss weights in sync too."""
 
-    def __init__(self, mcfg: Any):
+    def __init__(self, mcfg: Any, correspondence: Any = None):
         super().__init__()
         from pointdifformer_ros.model.loss import PointDifformerLoss
         from pointdifformer_ros.model.pointdifformer import PointDifformer
 
         self.model = PointDifformer(mcfg)
-        self.loss = PointDifformerLoss(mcfg)
+        self.loss = PointDifformerLoss(mcfg, correspondence)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, Any], dict[str, torch.Tensor]]:
         out = self.model(batch["src_points"], batch["src_hks"], batch["ref_points"], batch["ref_hks"])
@@ -292,7 +292,9 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
         return TrainResult(step=0, epoch=0, main=info.is_main)
 
     t = cfg.train
-    ds = PairDataset(train_seqs, gaps=cfg.data.gaps, single_scan=cfg.data.single_scan, seed=cfg.seed, train=True)
+    d = cfg.data
+    ds = PairDataset(train_seqs, gaps=d.gaps, single_scan=d.single_scan, seed=cfg.seed, train=True,
+                     reverse_prob=d.reverse_prob, pair_yaw_prob=d.pair_yaw_prob, pair_yaw_deg=d.pair_yaw_deg)
     sampler = EpochSampler(len(ds), t.batch_size, seed=cfg.seed, rank=info.rank, world_size=info.world_size)
     per_epoch = sampler.batches_per_epoch
     if per_epoch == 0:
@@ -315,7 +317,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
                                 generator=torch.Generator().manual_seed(cfg.seed))  # not the global RNG
 
     torch.manual_seed(cfg.seed)
-    module = TrainModule(mcfg).to(device)
+    module = TrainModule(mcfg, cfg.loss).to(device)
     optimizer = torch.optim.Adam(module.parameters(), lr=t.lr, weight_decay=t.weight_decay)
     state = {"step": 0, "epoch": 0, "batch": 0, "wall_s": 0.0, "best_score": None,
              "data": _data_summary(train_seqs, val_seqs, ds), "device": str(device),

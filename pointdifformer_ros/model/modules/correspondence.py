@@ -25,6 +25,7 @@ class Correspondences:
     score: torch.Tensor  # [B, K'] max_j W_att[i, j] of the first (full) attention
     src_index: torch.Tensor  # [B, K'] indices i into the source scan
     ref_index: torch.Tensor  # [B, K'] indices j*_i into the reference scan
+    logits: torch.Tensor  # [B, N, M] full attention logits of step i) (supervised in training)
 
 
 def gather_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -58,7 +59,8 @@ def attention_correspondences(src_feat: torch.Tensor, ref_feat: torch.Tensor, sr
     sub = torch.gather(sub, 2, ref_index.unsqueeze(1).expand(-1, k, -1))
     weights = torch.softmax(sub, dim=-1)  # [B, K', K']
     ref_soft = weights @ gather_rows(ref_points, ref_index)
-    return Correspondences(gather_rows(src_points, src_index), ref_soft, fx, fy, score_sel, src_index, ref_index)
+    return Correspondences(gather_rows(src_points, src_index), ref_soft, fx, fy, score_sel, src_index, ref_index,
+                           logits)
 
 
 class CorrespondenceWeights(nn.Module):
