@@ -19,7 +19,6 @@ from typing import Any
 from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC
 from pointdifformer_ros.errors import UserError
 
-POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 SETTLE_S = 0.3  # after a subscriber matches, let its side of discovery finish too
 ACK_WAIT_S = 1.0  # at the end, wait at most this long for reliable readers' acknowledgements
 
@@ -54,24 +53,9 @@ class Route:
 def plan_routes(topics: dict[str, Any], bag: Path, source: str | None, target: str | None,
                 gt_topic: str | None, no_gt: bool) -> tuple[Route, Route | None]:
     """(scan route, ground-truth route or None) from a reader's ``topics``; UserError if ambiguous."""
-    from pointdifformer_ros.datasets.bag import GT_TYPES
+    from pointdifformer_ros.datasets.bag import GT_TYPES, POINTCLOUD2, check_gt_topic, pick_points_topic
 
-    def describe() -> str:
-        return ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(topics.items())) or "none"
-
-    if source is not None:
-        if source not in topics:
-            raise UserError(f"topic {source} is not in {bag}; available: {describe()}")
-        if topics[source].msgtype != POINTCLOUD2:
-            raise UserError(f"topic {source} in {bag} is {topics[source].msgtype}, not {POINTCLOUD2}")
-    else:
-        clouds = sorted(n for n, i in topics.items() if i.msgtype == POINTCLOUD2)
-        if not clouds:
-            raise UserError(f"{bag} has no {POINTCLOUD2} topic; available: {describe()}")
-        if len(clouds) > 1:
-            raise UserError(f"{bag} has several PointCloud2 topics ({', '.join(clouds)}); choose one with "
-                            "--source-topic")
-        source = clouds[0]
+    source = pick_points_topic(bag, topics, source, option="--source-topic")
     if topics[source].msgcount == 0:
         raise UserError(f"topic {source} in {bag} has no messages")
     scans = Route(source, target or source, POINTCLOUD2)
@@ -80,11 +64,7 @@ def plan_routes(topics: dict[str, Any], bag: Path, source: str | None, target: s
             raise UserError("--gt-topic and --no-gt contradict each other")
         return scans, None
     if gt_topic is not None:
-        if gt_topic not in topics:
-            raise UserError(f"ground-truth topic {gt_topic} is not in {bag}; available: {describe()}")
-        if topics[gt_topic].msgtype not in GT_TYPES:
-            raise UserError(f"topic {gt_topic} in {bag} is {topics[gt_topic].msgtype}; ground truth must be one of "
-                            f"{', '.join(GT_TYPES)}")
+        check_gt_topic(bag, topics, gt_topic)
     elif GROUND_TRUTH_TOPIC in topics and topics[GROUND_TRUTH_TOPIC].msgtype in GT_TYPES:
         gt_topic = GROUND_TRUTH_TOPIC
     if gt_topic is None:

@@ -80,7 +80,13 @@ def _describe(topics: dict[str, Any]) -> str:
     return ", ".join(f"{name} ({info.msgtype})" for name, info in sorted(topics.items())) or "none"
 
 
-def _pick_points_topic(path: Path, topics: dict[str, Any], wanted: str | None) -> str:
+def pick_points_topic(path: Path, topics: dict[str, Any], wanted: str | None,
+                      option: str = "--points-topic") -> str:
+    """``wanted`` checked to be a PointCloud2 topic of the bag, or the bag's only one; UserError otherwise.
+
+    ``topics`` maps names to rosbags connection info (``msgtype``, ``msgcount``); ``option`` is the
+    command-line flag named in the error when the choice is ambiguous.
+    """
     if wanted is not None:
         if wanted not in topics:
             raise UserError(f"topic {wanted} is not in {path}; available: {_describe(topics)}")
@@ -91,18 +97,23 @@ def _pick_points_topic(path: Path, topics: dict[str, Any], wanted: str | None) -
     if not clouds:
         raise UserError(f"{path} has no {POINTCLOUD2} topic; available: {_describe(topics)}")
     if len(clouds) > 1:
-        raise UserError(f"{path} has several PointCloud2 topics ({', '.join(clouds)}); choose one with --points-topic")
+        raise UserError(f"{path} has several PointCloud2 topics ({', '.join(clouds)}); choose one with {option}")
     return clouds[0]
+
+
+def check_gt_topic(path: Path, topics: dict[str, Any], wanted: str) -> str:
+    """``wanted``, checked to be a pose topic of the bag (one of GT_TYPES); UserError otherwise."""
+    if wanted not in topics:
+        raise UserError(f"topic {wanted} is not in {path}; available: {_describe(topics)}")
+    if topics[wanted].msgtype not in GT_TYPES:
+        raise UserError(f"topic {wanted} in {path} is {topics[wanted].msgtype}; ground truth must be one of "
+                        f"{', '.join(GT_TYPES)}")
+    return wanted
 
 
 def _pick_gt_topic(path: Path, topics: dict[str, Any], wanted: str | None) -> str | None:
     if wanted is not None:
-        if wanted not in topics:
-            raise UserError(f"topic {wanted} is not in {path}; available: {_describe(topics)}")
-        if topics[wanted].msgtype not in GT_TYPES:
-            raise UserError(f"topic {wanted} in {path} is {topics[wanted].msgtype}; ground truth must be one of "
-                            f"{', '.join(GT_TYPES)}")
-        return wanted
+        return check_gt_topic(path, topics, wanted)
     candidates = sorted(t for t, info in topics.items() if info.msgtype in GT_TYPES and info.msgcount > 0)
     if GROUND_TRUTH_TOPIC in candidates:
         return GROUND_TRUTH_TOPIC
@@ -132,7 +143,7 @@ class BagSequence:
             topics = reader.topics
             if reader.message_count == 0:
                 raise UserError(f"{self.path} is an empty bag (no messages)")
-            self.points_topic = _pick_points_topic(self.path, topics, points_topic)
+            self.points_topic = pick_points_topic(self.path, topics, points_topic)
             total = topics[self.points_topic].msgcount
             if total == 0:
                 raise UserError(f"topic {self.points_topic} in {self.path} has no messages")
