@@ -16,6 +16,10 @@ the pose of scan k in scan k-1's frame, as the pipeline's ``Registration``):
 * Registration recall: fraction of pairs with RRE < 5 deg and RTE < 2 m (the KITTI thresholds of
   the authors' code), and a strict one with RRE < 1 deg and RTE < 0.3 m.
 * KITTI devkit t_rel / r_rel: the devkit's ``calcSequenceErrors`` (see :func:`kitti_devkit_errors`).
+* Motion fit (extra keys ``tx_bias_cm``, ``tx_corr``): mean signed forward (x) translation error and
+  the correlation of estimated with true forward translation over the pairs. A learned model that
+  regresses a typical motion instead of registering shows as a bias and a low correlation even where
+  its RMSE looks moderate (``tx_corr`` is None when the true motion hardly varies).
 * ATE: RMSE of position residuals after the least-squares SE(3) (no scale) Umeyama alignment of
   the estimated positions to the ground-truth ones.
 """
@@ -227,8 +231,20 @@ def evaluate(gt_poses: np.ndarray, est_poses: np.ndarray) -> dict[str, float | i
     out.update(pair_metrics(pair_errors(est_rel, gt_rel)))
     out["kitti_t_rel_pct"], out["kitti_r_rel_deg_per_100m"] = kitti_drift(gt_poses, est_poses)
     out["ate_rmse_m"] = ate_rmse(gt_poses, est_poses)
+    out.update(motion_fit(est_rel, gt_rel))
     out["pairs"] = int(len(est_rel))
     return out
+
+
+def motion_fit(est_rel: np.ndarray, gt_rel: np.ndarray) -> dict[str, float | None]:
+    """tx_bias_cm and tx_corr of relative motions (K, 4, 4); see the module docstring."""
+    est_x, gt_x = est_rel[:, 0, 3], gt_rel[:, 0, 3]
+    if not len(gt_x):
+        return {"tx_bias_cm": None, "tx_corr": None}
+    corr = None
+    if gt_x.std() > 1e-3 and est_x.std() > 0:  # > 1 mm spread, else the correlation is noise
+        corr = float(np.corrcoef(est_x, gt_x)[0, 1])
+    return {"tx_bias_cm": float(np.mean(est_x - gt_x) * 100.0), "tx_corr": corr}
 
 
 class PeakMemory:

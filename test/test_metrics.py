@@ -169,3 +169,18 @@ def test_mismatched_lengths_are_rejected():
     gt = wiggly_gt(5)
     with pytest.raises(ValueError):
         metrics.evaluate(gt, gt[:4])
+
+
+def test_motion_fit_exposes_a_model_that_predicts_a_typical_motion():
+    speeds = np.linspace(0.0, 1.5, 30)  # stop-and-go: 0 to 1.5 m per scan
+    gt = np.cumsum(np.r_[0.0, speeds])
+    gt_poses = np.stack([make_pose(np.eye(3), [x, 0.0, 0.0]) for x in gt])
+    exact = metrics.evaluate(gt_poses, gt_poses)
+    assert exact["tx_bias_cm"] == pytest.approx(0.0, abs=1e-9) and exact["tx_corr"] == pytest.approx(1.0)
+    # "1 m forward, whatever happened", with a little noise
+    guess = np.cumsum(np.r_[0.0, 1.0 + 0.05 * np.sin(np.arange(30) * 2.1)])
+    prior = metrics.evaluate(gt_poses, np.stack([make_pose(np.eye(3), [x, 0.0, 0.0]) for x in guess]))
+    assert prior["tx_bias_cm"] == pytest.approx(100 * (1.0 - speeds.mean()), abs=2.0)
+    assert abs(prior["tx_corr"]) < 0.3
+    constant = np.stack([make_pose(np.eye(3), [0.8 * k, 0.0, 0.0]) for k in range(31)])
+    assert metrics.evaluate(constant, constant)["tx_corr"] is None  # no spread in the true motion
