@@ -1,8 +1,13 @@
 # Training data and schedule of the shipped model (pointdifformer_ros/models/pointdifformer.pt2).
 #
-#   pointdifformer train --config config/train_release.yaml --out runs/release            # CPU or GPU (auto)
-#   pointdifformer train --config config/train_release.yaml --out runs/release --resume runs/release/checkpoints/last.pt
-#   pointdifformer export --checkpoint runs/release/checkpoints/best.pt --out pointdifformer_ros/models/pointdifformer.pt2
+# The shipped model was trained in two stages on the 2-core CPU (no GPU was lent), see MODEL_CARD.md:
+#   # stage 1: the first 4000 steps of this schedule
+#   pointdifformer train --config config/train_release.yaml --out runs/stage1 --stop-after 4000
+#   # stage 2: from those weights, 6000 steps with source offsets against matching by position
+#   pointdifformer train --config config/train_release.yaml --out runs/stage2 --init runs/stage1/checkpoints/last.pt \
+#       --set data.src_offset_prob=0.5 --set train.max_steps=6000 --set train.schedule.warmup_steps=100
+#   pointdifformer export --checkpoint runs/stage2/checkpoints/best.pt --out pointdifformer_ros/models/pointdifformer.pt2
+# With more compute, one run of this file with data.src_offset_prob 0.5 from the start is the simpler recipe.
 #
 # Everything is simulated (pointdifformer simulate) along segments of the real KITTI 00-10 and
 # Boreas trajectories in ../shared/data/trajectories (found by the simulator; $POINTDIFFORMER_DATA

@@ -104,10 +104,11 @@ def test_consecutive_pairs_follow_ref_equals_r_src_plus_t():
     assert ds[0]["translation"][0] > 1.0
 
 
-def test_reversed_and_turned_pairs_stay_consistent_and_remove_the_forward_prior():
+def test_reversed_turned_and_offset_pairs_stay_consistent_and_remove_the_forward_prior():
     world = np.random.default_rng(4).uniform(-20, 20, (64, 3))
     seq = _cached_from_points(world, synthetic_poses(6, step=1.3, yaw_rate_deg=4.0))
-    ds = tdata.PairDataset([seq], gaps=(1, 2), train=True, reverse_prob=0.5, pair_yaw_prob=0.5, pair_yaw_deg=180.0)
+    ds = tdata.PairDataset([seq], gaps=(1, 2), train=True, reverse_prob=0.5, pair_yaw_prob=0.5, pair_yaw_deg=180.0,
+                           src_offset_prob=0.5, src_offset=(2.0, 2.0, 0.3), src_offset_yaw_deg=5.0)
     forward, headings = [], []
     for epoch in range(40):
         for i in range(len(ds)):

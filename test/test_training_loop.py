@@ -43,16 +43,16 @@ def _config(root: Path, cache: Path, **train) -> dict:
     }
 
 
-def _run(root, tmp_path, name, steps=None, resume=None, **train):
+def _run(root, tmp_path, name, steps=None, resume=None, stop_after=None, **train):
     raw = _config(root, tmp_path / "cache", **train)
     if steps is not None:
         raw["train"]["max_steps"] = steps
     cfg = config_from_dict(raw)
-    return train_run(cfg, tmp_path / name, resume)
+    return train_run(cfg, tmp_path / name, resume, stop_after)
 
 
-def train_run(cfg, out, resume=None):
-    return train(cfg, RunOptions(out=out, resume=resume, device="cpu", progress=False))
+def train_run(cfg, out, resume=None, stop_after=None):
+    return train(cfg, RunOptions(out=out, resume=resume, device="cpu", progress=False, stop_after=stop_after))
 
 
 def _params(module) -> dict[str, torch.Tensor]:
@@ -93,6 +93,32 @@ def test_resume_continues_exactly(data_root, tmp_path):
     assert ckpt["step"] == 9 and ckpt["extra"]["train_state"]["batch"] == 3 and ckpt["optimizer"]["state"]
     model, loss = build_from_checkpoint(ckpt)
     assert loss.eta_p.item() == pytest.approx(resumed.module.loss.eta_p.item())
+
+
+def test_stop_after_pauses_a_run_without_shortening_its_schedule(data_root, tmp_path):
+    full = _run(data_root, tmp_path, "full", steps=9, lr=1e-3, schedule={"name": "cosine"})
+    part = _run(data_root, tmp_path, "part", steps=9, stop_after=5, lr=1e-3, schedule={"name": "cosine"})
+    assert part.step == 5 and part.losses == full.losses[:5]
+    with open(tmp_path / "part" / "train_log.csv") as f:
+        lrs = [float(r["lr"]) for r in csv.DictReader(f) if r["loss"]]
+    assert lrs[-1] == pytest.approx(lr_at(4, 9, 1e-3, ScheduleConfig("cosine")))  # not the end of a 5-step cosine
+    resumed = _run(data_root, tmp_path, "part", steps=9, lr=1e-3, schedule={"name": "cosine"},
+                   resume=tmp_path / "part" / "checkpoints" / "last.pt")
+    assert resumed.losses == full.losses[5:]
+
+
+def test_set_overrides_config_values(tmp_path):
+    from pointdifformer_ros.errors import UserError
+    from pointdifformer_ros.training.config import load_config
+
+    path = tmp_path / "c.yaml"
+    path.write_text("train: {lr: 1.0e-4}\ndata: {train: [{path: x}]}\n")
+    cfg = load_config(path, ["train.lr=3e-4", "data.src_offset_prob=0.5", "train.schedule.warmup_steps=7"])
+    assert cfg.train.lr == 3e-4 and cfg.data.src_offset_prob == 0.5 and cfg.train.schedule.warmup_steps == 7
+    with pytest.raises(UserError, match="expected section.key=value"):
+        load_config(path, ["train.lr"])
+    with pytest.raises(UserError, match="data.src_offset_prob"):
+        load_config(path, ["data.src_offset_prob=3"])
 
 
 def test_loss_and_errors_decrease_on_a_handful_of_pairs(data_root, tmp_path):

@@ -40,7 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="run directory: checkpoints, logs, cache")
     parser.add_argument("--resume", type=Path, help="continue from this checkpoint (model, optimiser, step, RNG)")
     parser.add_argument("--init", type=Path, help="start a new run from these weights (num_points may differ)")
-    parser.add_argument("--steps", type=_positive_int, help="stop after this many optimiser steps in total")
+    parser.add_argument("--steps", type=_positive_int, help="override train.max_steps (the schedule's length)")
+    parser.add_argument("--stop-after", type=_positive_int,
+                        help="end the run at this step without shortening the schedule (--resume continues it)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set data.src_offset_prob=0.5 (repeatable)")
     parser.add_argument("--epochs", type=_positive_int, help="override train.epochs")
     parser.add_argument("--batch-size", type=_positive_int, help="override train.batch_size (per process)")
     parser.add_argument("--lr", type=_positive_float, help="override train.lr")
@@ -59,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from pointdifformer_ros.training.config import load_config, replace
     from pointdifformer_ros.training.train import RunOptions, train
 
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, args.overrides)
     cfg = replace(cfg, max_steps=args.steps, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                   num_workers=args.workers)
     if args.seed is not None:
@@ -74,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     if args.init is not None and not args.init.is_file():
         raise UserError(f"--init {args.init}: no such checkpoint")
     opts = RunOptions(out=args.out, resume=args.resume, device=args.device, threads=args.threads,
-                      progress=not args.no_progress, prepare_only=args.prepare_only, init=args.init)
+                      progress=not args.no_progress, prepare_only=args.prepare_only, init=args.init,
+                      stop_after=args.stop_after)
     result = train(cfg, opts)
     if not result.main:  # under torchrun only rank 0 reports
         return 0

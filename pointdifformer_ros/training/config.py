@@ -91,6 +91,13 @@ class DataConfig:
     reverse_prob: float = 0.0
     pair_yaw_prob: float = 0.0
     pair_yaw_deg: float = 180.0
+    # Against matching by position (a shortcut while motions are small against the point spacing):
+    # with probability src_offset_prob the source scan is moved by a random rigid offset, translation
+    # U[-a, a] per axis (metres) and yaw U[-src_offset_yaw_deg, src_offset_yaw_deg], ground truth
+    # adjusted, as if registration started from a wrong initial guess.
+    src_offset_prob: float = 0.0
+    src_offset: tuple[float, float, float] = (2.0, 2.0, 0.3)
+    src_offset_yaw_deg: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -370,7 +377,9 @@ def _validate(cfg: TrainConfig, source: str) -> None:
         raise _fail(f"{source}: data.gaps", "must be a non-empty list of frame gaps >= 1")
     if d.single_scan.ratio < 0:
         raise _fail(f"{source}: data.single_scan.ratio", "must be >= 0")
-    for name in ("reverse_prob", "pair_yaw_prob"):
+    if any(a < 0 for a in d.src_offset) or d.src_offset_yaw_deg < 0:
+        raise _fail(f"{source}: data.src_offset", "offsets must be >= 0")
+    for name in ("reverse_prob", "pair_yaw_prob", "src_offset_prob"):
         if not 0.0 <= getattr(d, name) <= 1.0:
             raise _fail(f"{source}: data.{name}", f"must be in [0, 1], got {getattr(d, name)}")
     if not 0.0 <= d.pair_yaw_deg <= 180.0:
@@ -451,8 +460,12 @@ def config_from_dict(raw: Any, source: str = "config", base: Path | None = None)
     return cfg
 
 
-def load_config(path: str | Path) -> TrainConfig:
-    """Read a training YAML file; relative paths inside resolve against the file's folder."""
+def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> TrainConfig:
+    """Read a training YAML file; relative paths inside resolve against the file's folder.
+
+    ``overrides``: ``section.key=value`` strings (value parsed as YAML) applied before validation,
+    e.g. ``data.src_offset_prob=0.5`` or ``train.schedule.warmup_steps=100``.
+    """
     path = Path(path)
     try:
         text = path.read_text()
@@ -464,7 +477,35 @@ def load_config(path: str | Path) -> TrainConfig:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark else ""
         raise UserError(f"{path}:{where} invalid YAML ({getattr(exc, 'problem', None) or exc})") from None
+    for item in overrides:
+        raw = _apply_override(raw, item)
     return config_from_dict(raw, source=str(path), base=path.resolve().parent)
+
+
+def _apply_override(raw: Any, item: str) -> dict[str, Any]:
+    key, sep, text = item.partition("=")
+    parts = key.strip().split(".")
+    if not sep or not all(parts):
+        raise UserError(f"--set {item!r}: expected section.key=value")
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:
+        raise UserError(f"--set {item!r}: the value is not valid YAML") from None
+    if isinstance(value, str):  # YAML 1.1 reads 3e-4 (no dot) as a string
+        try:
+            value = float(value)
+        except ValueError:
+            pass
+    out = dict(_mapping(raw, "config"))
+    node = out
+    for name in parts[:-1]:
+        child = node.get(name)
+        if child is not None and not isinstance(child, dict):
+            raise UserError(f"--set {item!r}: {name} is not a section")
+        node[name] = dict(child or {})
+        node = node[name]
+    node[parts[-1]] = value
+    return out
 
 
 def replace(cfg: TrainConfig, **train_overrides: Any) -> TrainConfig:

@@ -290,17 +290,20 @@ class PairDataset(Dataset):
     """Scan pairs from cached sequences. Item ``k`` of the sampler encodes (epoch, index).
 
     ``train=False`` gives the fixed validation pairs: consecutive scans, clean variant 0.
-    ``reverse_prob`` and ``pair_yaw_prob``/``pair_yaw_deg``: see DataConfig (training pairs only).
+    ``reverse_prob``, ``pair_yaw_*`` and ``src_offset*``: see DataConfig (training pairs only).
     """
 
     def __init__(self, sequences: list[CachedSequence], *, gaps: Iterable[int] = (1,),
                  single_scan: SingleScanConfig | None = None, seed: int = 0, train: bool = True,
                  max_pairs: int | None = None, reverse_prob: float = 0.0, pair_yaw_prob: float = 0.0,
-                 pair_yaw_deg: float = 180.0):
+                 pair_yaw_deg: float = 180.0, src_offset_prob: float = 0.0,
+                 src_offset: tuple[float, float, float] = (2.0, 2.0, 0.3), src_offset_yaw_deg: float = 5.0):
         self.sequences = sequences
         self.seed = seed
         self.train = train
         self.reverse_prob, self.pair_yaw_prob, self.pair_yaw_deg = reverse_prob, pair_yaw_prob, pair_yaw_deg
+        self.src_offset_prob, self.src_offset_yaw_deg = src_offset_prob, src_offset_yaw_deg
+        self.src_offset = np.asarray(src_offset, dtype=np.float64)
         self.single_scan = single_scan or SingleScanConfig()
         offsets = np.cumsum([0] + [len(s) for s in sequences])
         self._offsets = offsets
@@ -349,6 +352,14 @@ class PairDataset(Dataset):
             src_pts = (np.asarray(seq.points[ref_i, v_src], dtype=np.float64) - translation) @ rotation
             src_hks = seq.hks[ref_i, v_src]
         ref_pts = seq.points[ref_i, v_ref]
+        if self.train and rng.random() < self.src_offset_prob:
+            # src' = D src, D = (Q, d): ref = R src + t = (R Q^T) src' + (t - R Q^T d)
+            q = Rotation.from_euler("z", rng.uniform(-self.src_offset_yaw_deg, self.src_offset_yaw_deg),
+                                    degrees=True).as_matrix()
+            d = rng.uniform(-1.0, 1.0, 3) * self.src_offset
+            src_pts = np.asarray(src_pts, dtype=np.float64) @ q.T + d
+            rotation = rotation @ q.T
+            translation = translation - rotation @ d
         if self.train and rng.random() < self.pair_yaw_prob:
             # both scans turned by Q about the sensor's z axis: Q ref = (Q R Q^T) (Q src) + Q t; the HKS
             # is invariant under rigid motion

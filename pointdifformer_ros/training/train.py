@@ -58,6 +58,7 @@ class RunOptions:
     progress: bool = True
     prepare_only: bool = False
     init: Path | None = None  # start from these weights (not a resume: new optimiser, step 0)
+    stop_after: int | None = None  # end the run at this step; the schedule still spans max_steps
 
 
 @dataclass
@@ -294,13 +295,16 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
     t = cfg.train
     d = cfg.data
     ds = PairDataset(train_seqs, gaps=d.gaps, single_scan=d.single_scan, seed=cfg.seed, train=True,
-                     reverse_prob=d.reverse_prob, pair_yaw_prob=d.pair_yaw_prob, pair_yaw_deg=d.pair_yaw_deg)
+                     reverse_prob=d.reverse_prob, pair_yaw_prob=d.pair_yaw_prob, pair_yaw_deg=d.pair_yaw_deg,
+                     src_offset_prob=d.src_offset_prob, src_offset=d.src_offset,
+                     src_offset_yaw_deg=d.src_offset_yaw_deg)
     sampler = EpochSampler(len(ds), t.batch_size, seed=cfg.seed, rank=info.rank, world_size=info.world_size)
     per_epoch = sampler.batches_per_epoch
     if per_epoch == 0:
         raise UserError(f"data: {len(ds)} training pairs are fewer than batch_size x processes "
                         f"({t.batch_size} x {info.world_size})")
     total = t.epochs * per_epoch if t.max_steps is None else t.max_steps  # max_steps wins over epochs
+    end = total if opts.stop_after is None else min(total, opts.stop_after)
     loader_gen = torch.Generator()
     loader = DataLoader(ds, batch_size=t.batch_size, sampler=sampler, num_workers=t.num_workers,
                         worker_init_fn=worker_init, generator=loader_gen, drop_last=True,
@@ -386,7 +390,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
 
     module.train()
     try:
-        while state["step"] < total:
+        while state["step"] < end:
             epoch = state["epoch"]
             sampler.set_epoch(epoch, state["batch"])
             loader_gen.manual_seed(cfg.seed * 7919 + epoch)
@@ -414,7 +418,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(epoch=epoch + 1, loss=f"{value:.4f}", lr=f"{optimizer.param_groups[0]['lr']:.2e}")
-                if info.is_main and (state["step"] % t.log_every == 0 or state["step"] == total):
+                if info.is_main and (state["step"] % t.log_every == 0 or state["step"] in (total, end)):
                     now = time.perf_counter()
                     means = {k: float(np.nanmean([r[k] for r in interval])) if any(
                         math.isfinite(r[k]) for r in interval) else None for k in interval[0]}
@@ -426,14 +430,14 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
                     interval, interval_start = [], now
                 if not finite and info.is_main:
                     print(f"step {state['step']}: non-finite gradient norm, update skipped", flush=True)
-                if state["step"] >= total:
+                if state["step"] >= end:
                     break
                 if t.checkpoint_every and state["step"] % t.checkpoint_every == 0:
                     checkpoint("last.pt")
                 if t.val_every and state["step"] % t.val_every == 0 and state["batch"] < per_epoch:
                     result.val = run_validation()  # extra points on the learning curve (epoch ends validate anyway)
             epoch_done = state["batch"] >= per_epoch
-            result.val = run_validation() if (epoch_done or state["step"] >= total) else result.val
+            result.val = run_validation() if (epoch_done or state["step"] >= end) else result.val
             checkpoint("last.pt")
             if epoch_done:
                 if info.is_main and t.keep_epoch_checkpoints:
