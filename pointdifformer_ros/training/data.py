@@ -290,7 +290,8 @@ class PairDataset(Dataset):
     """Scan pairs from cached sequences. Item ``k`` of the sampler encodes (epoch, index).
 
     ``train=False`` gives the fixed validation pairs: consecutive scans, clean variant 0.
-    ``reverse_prob``, ``pair_yaw_*`` and ``src_offset*``: see DataConfig (training pairs only).
+    ``reverse_prob``, ``pair_yaw_*`` and ``src_offset*``: see DataConfig (training pairs only); an
+    augmentation with probability 0 draws no random numbers, so adding one leaves older runs' data as it was.
     """
 
     def __init__(self, sequences: list[CachedSequence], *, gaps: Iterable[int] = (1,),
@@ -334,7 +335,7 @@ class PairDataset(Dataset):
             si, ref_i, src_i = (int(x) for x in self.pairs[index])
             seq = self.sequences[si]
             v_ref, v_src = (rng.integers(self.variants, size=2) if self.train else (0, 0))
-            if self.train and rng.random() < self.reverse_prob:
+            if self.train and self.reverse_prob > 0 and rng.random() < self.reverse_prob:
                 ref_i, src_i = src_i, ref_i
             rel = invert(seq.poses[ref_i]) @ seq.poses[src_i]
             rotation, translation = rel[:3, :3], rel[:3, 3]
@@ -352,7 +353,7 @@ class PairDataset(Dataset):
             src_pts = (np.asarray(seq.points[ref_i, v_src], dtype=np.float64) - translation) @ rotation
             src_hks = seq.hks[ref_i, v_src]
         ref_pts = seq.points[ref_i, v_ref]
-        if self.train and rng.random() < self.src_offset_prob:
+        if self.train and self.src_offset_prob > 0 and rng.random() < self.src_offset_prob:
             # src' = D src, D = (Q, d): ref = R src + t = (R Q^T) src' + (t - R Q^T d)
             q = Rotation.from_euler("z", rng.uniform(-self.src_offset_yaw_deg, self.src_offset_yaw_deg),
                                     degrees=True).as_matrix()
@@ -360,7 +361,7 @@ class PairDataset(Dataset):
             src_pts = np.asarray(src_pts, dtype=np.float64) @ q.T + d
             rotation = rotation @ q.T
             translation = translation - rotation @ d
-        if self.train and rng.random() < self.pair_yaw_prob:
+        if self.train and self.pair_yaw_prob > 0 and rng.random() < self.pair_yaw_prob:
             # both scans turned by Q about the sensor's z axis: Q ref = (Q R Q^T) (Q src) + Q t; the HKS
             # is invariant under rigid motion
             q = Rotation.from_euler("z", rng.uniform(-self.pair_yaw_deg, self.pair_yaw_deg), degrees=True).as_matrix()
