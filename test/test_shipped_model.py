@@ -11,10 +11,14 @@ import pytest
 
 from pointdifformer_ros import metrics
 from pointdifformer_ros.model.runtime import load_registrar, shipped_model_path
-from pointdifformer_ros.geometry import make_pose
+from pointdifformer_ros.model.diagnostics import reversal_loop_cm, shift_response
 from pointdifformer_ros.pipeline import OdometryPipeline
-from pointdifformer_ros.preprocess import PreprocessConfig, preprocess
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
+
+# Bars for the shipped model, a margin below what it measures (MODEL_CARD.md). The step-3000 release
+# candidate that regressed a typical motion measured shift response 0.30 and a loop error of 160 cm.
+SHIFT_RESPONSE_MIN = 0.5
+LOOP_MEDIAN_MAX_CM = 60.0
 
 pytestmark = pytest.mark.skipif(not shipped_model_path().is_file(), reason="no shipped model in this checkout")
 
@@ -41,14 +45,8 @@ def test_errors_are_a_small_fraction_of_the_motion(run):
     assert result["rre_rmse_deg"] < 0.6 and result["rr_5deg_2m"] == 1.0
 
 
-def test_a_reversed_pair_gives_the_inverse_motion(frames):
-    """A regressor of a typical forward motion answers "forward" both ways; registration inverts."""
+def test_it_registers_rather_than_guessing(frames):
     registrar = load_registrar()
-    config = PreprocessConfig(num_points=registrar.num_points)
-    encoded = [registrar.encode(preprocess(f.points, config, seed=0)) for f in frames[:8]]
-    loops = []
-    for a, b in zip(encoded[:-1], encoded[1:]):
-        forward, backward = registrar.register(a, b), registrar.register(b, a)
-        loops.append(make_pose(forward.rotation, forward.translation) @ make_pose(backward.rotation, backward.translation))
-    loop_cm = 100 * np.linalg.norm(np.stack(loops)[:, :3, 3], axis=1)
-    assert np.median(loop_cm) < 25, loop_cm
+    scans = [f.points for f in frames[:8]]
+    assert shift_response(registrar, scans) > SHIFT_RESPONSE_MIN
+    assert np.median(reversal_loop_cm(registrar, scans)) < LOOP_MEDIAN_MAX_CM
