@@ -13,6 +13,7 @@ pointdifformer:
     voxel_size: 0.3             # m; 0 disables voxel downsampling
     min_points: 100             # scans with fewer valid points are skipped
     seed: 0                     # sampling seed, the same for every scan
+    samplings: 1                # K samplings per scan (seeds seed..seed+K-1), registrations averaged; cost x K
     # Frames (REP-105). odom_frame is base_frame at the first scan.
     odom_frame: odom
     base_frame: base_link

@@ -50,7 +50,7 @@ def icp_pipeline_config(config: IcpConfig = IcpConfig(), base: PreprocessConfig 
     base = base or PreprocessConfig()
     pre = PreprocessConfig(min_range=base.min_range, max_range=base.max_range, voxel_size=config.voxel_size,
                            num_points=config.max_points, min_points=base.min_points)
-    return PipelineConfig(preprocess=pre, seed=seed, max_time_gap=0.0, reset_on_backwards=False)
+    return PipelineConfig(preprocess=pre, seed=seed, samplings=1, max_time_gap=0.0, reset_on_backwards=False)
 
 
 class SmallGicpRegistrar:

@@ -110,6 +110,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("min_points", _PRE.min_points, "skip scans with fewer valid points after filtering",
               int_range=(1, 1 << 20)),
     ParamSpec("seed", _PIPE.seed, "point sampling seed (the same for every scan)", int_range=(0, 2**31 - 1)),
+    ParamSpec("samplings", _PIPE.samplings, "independent samplings per scan, registrations averaged (cost x K)",
+              int_range=(1, 16)),
     ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
     ParamSpec("base_frame", "base_link", "robot frame the odometry is expressed for"),
     ParamSpec("lidar_frame", "", "LiDAR frame; empty = the cloud's header.frame_id"),
@@ -146,6 +148,7 @@ class NodeSettings:
     device: str
     preprocess: PreprocessConfig
     seed: int
+    samplings: int
     odom_frame: str
     base_frame: str
     lidar_frame: str
@@ -163,8 +166,8 @@ class NodeSettings:
 
     @property
     def pipeline(self) -> PipelineConfig:
-        return PipelineConfig(preprocess=self.preprocess, seed=self.seed, max_time_gap=self.max_time_gap,
-                              reset_on_backwards=self.reset_on_backwards)
+        return PipelineConfig(preprocess=self.preprocess, seed=self.seed, samplings=self.samplings,
+                              max_time_gap=self.max_time_gap, reset_on_backwards=self.reset_on_backwards)
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> "NodeSettings":
@@ -201,6 +204,7 @@ class NodeSettings:
             raise UserError(f"parameter {str(exc).removeprefix('preprocess.')}") from None
         extrinsic = None if v["base_to_lidar"] is None else extrinsic_from_list(v["base_to_lidar"])
         return cls(model_path=v["model_path"], device=v["device"], preprocess=pre, seed=int(v["seed"]),
+                   samplings=int(v["samplings"]),
                    odom_frame=v["odom_frame"], base_frame=v["base_frame"], lidar_frame=v["lidar_frame"],
                    base_to_lidar=extrinsic, publish_tf=bool(v["publish_tf"]), invert_tf=bool(v["invert_tf"]),
                    qos_reliability=v["qos_reliability"], queue_size=int(v["queue_size"]),

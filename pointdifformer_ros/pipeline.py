@@ -2,6 +2,10 @@
 
 preprocess -> encode (once per scan, cached) -> register against the previous scan -> accumulate.
 Nothing here imports ROS, so offline replay and the live node run the exact same code.
+
+With ``samplings`` K > 1 each scan is sampled K times (seeds seed .. seed + K - 1) and the K pairwise
+registrations are averaged: most of a learned model's per-pair error comes from which N points the
+random sampling happened to keep, and that part averages out (K times the model's cost).
 """
 from __future__ import annotations
 
@@ -13,7 +17,7 @@ import numpy as np
 
 from pointdifformer_ros.errors import ScanError
 from pointdifformer_ros.geometry import make_pose
-from pointdifformer_ros.preprocess import PreprocessConfig, preprocess
+from pointdifformer_ros.preprocess import PreprocessConfig, preprocess_samplings
 
 
 @dataclass
@@ -40,6 +44,7 @@ class Registrar(Protocol):
 class PipelineConfig:
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     seed: int = 0  # sampling seed, the same for every scan: same scan, same samples
+    samplings: int = 1  # independent samplings per scan whose registrations are averaged
     max_time_gap: float = 1.0  # seconds; a larger forward jump resets the chain (<= 0 disables)
     reset_on_backwards: bool = True  # a stamp going backwards resets the chain (else the scan is skipped)
 
@@ -65,7 +70,7 @@ class OdometryPipeline:
 
     def reset(self) -> None:
         """Forget the previous scan and restart the pose at identity."""
-        self._previous: object | None = None
+        self._previous: list[object] | None = None
         self._previous_stamp: float | None = None
         self._pose = np.eye(4)
 
@@ -77,24 +82,27 @@ class OdometryPipeline:
         """Run one scan. Raises ScanError (chain untouched) when the scan cannot be used."""
         event = self._check_stamp(stamp)
         t0 = time.perf_counter()
-        sampled = preprocess(points, self.config.preprocess, seed=self.config.seed)
+        seeds = range(self.config.seed, self.config.seed + max(1, self.config.samplings))
+        sampled = preprocess_samplings(points, self.config.preprocess, seeds)
         t1 = time.perf_counter()
-        encoded = self.registrar.encode(sampled)
+        encoded = [self.registrar.encode(s) for s in sampled]
         t2 = time.perf_counter()
         timings = {"preprocess": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3}
         if self._previous is None:
             self._accept(stamp, encoded)
             return StepResult(stamp, np.eye(4), self.pose, 1.0, True, event, timings)
-        reg = self.registrar.register(self._previous, encoded)
+        regs = [self.registrar.register(p, c) for p, c in zip(self._previous, encoded)]
         timings["register"] = (time.perf_counter() - t2) * 1e3
-        relative = make_pose(reg.rotation, reg.translation)
-        if not reg.valid or not np.all(np.isfinite(relative)):
+        good = [r for r in regs if r.valid and np.all(np.isfinite(make_pose(r.rotation, r.translation)))]
+        if not good:
             raise ScanError("registration invalid (degenerate correspondences); scan skipped, chain kept")
+        relative = average_registrations(good)
+        quality = float(np.mean([r.quality for r in good])) * len(good) / len(regs)
         self._pose = self._pose @ relative
         self._accept(stamp, encoded)
-        return StepResult(stamp, relative, self.pose, float(reg.quality), False, None, timings)
+        return StepResult(stamp, relative, self.pose, quality, False, None, timings)
 
-    def _accept(self, stamp: float, encoded: object) -> None:
+    def _accept(self, stamp: float, encoded: list[object]) -> None:
         self._previous = encoded
         self._previous_stamp = stamp
 
@@ -116,6 +124,16 @@ class OdometryPipeline:
             self.reset()
             return f"time jump of {stamp - last:.3f} s > max_time_gap {gap} s; odometry reset"
         return None
+
+
+def average_registrations(regs: list[Registration]) -> np.ndarray:
+    """4x4 mean of rigid transforms: mean translation, rotation = the chordal mean (the rotation
+    nearest the mean matrix, by SVD). Exact for one registration."""
+    if len(regs) == 1:
+        return make_pose(regs[0].rotation, regs[0].translation)
+    u, _, vt = np.linalg.svd(np.mean([r.rotation for r in regs], axis=0))
+    flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    return make_pose(u @ flip @ vt, np.mean([r.translation for r in regs], axis=0))
 
 
 def covariance_from_quality(quality: float, mode: str = "quality", constant: float = 0.01,

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -140,6 +141,19 @@ def preprocess(points: np.ndarray, config: PreprocessConfig, seed: int) -> np.nd
     ``valid_mask & range_mask``, then ``voxel_downsample``, then ``sample_indices``.
     Raises ScanError when fewer than ``config.min_points`` points survive filtering.
     """
+    return preprocess_samplings(points, config, (seed,))[0]
+
+
+def preprocess_samplings(points: np.ndarray, config: PreprocessConfig, seeds: Sequence[int]) -> list[np.ndarray]:
+    """``[preprocess(points, config, s) for s in seeds]``, filtering and downsampling the scan once."""
+    kept = _filtered(points, config)
+    count = kept.shape[1]
+    return [np.ascontiguousarray(np.take(kept, sample_indices(count, config.num_points, s), axis=1).T,
+                                 dtype=np.float32) for s in seeds]
+
+
+def _filtered(points: np.ndarray, config: PreprocessConfig) -> np.ndarray:
+    """Valid, in-range, voxel-downsampled points as (3, M) rows; ScanError below min_points."""
     rows = _rows(points)
     squared = _squared_range(rows)
     # One pass: a NaN fails every comparison, an Inf fails isfinite, (0, 0, 0) has squared range 0.
@@ -151,5 +165,4 @@ def preprocess(points: np.ndarray, config: PreprocessConfig, seed: int) -> np.nd
     count = kept.shape[1]
     if count < config.min_points:
         raise ScanError(f"scan has {count} valid points after filtering, fewer than min_points={config.min_points}")
-    picked = np.take(kept, sample_indices(count, config.num_points, seed), axis=1)
-    return np.ascontiguousarray(picked.T, dtype=np.float32)
+    return kept

@@ -81,11 +81,12 @@ class KissMethod:
         return self.odometry.step(points, times)
 
 
-def replay_pipeline_config(preprocess: PreprocessConfig | None = None, seed: int = 0) -> PipelineConfig:
+def replay_pipeline_config(preprocess: PreprocessConfig | None = None, seed: int = 0,
+                           samplings: int = PipelineConfig.samplings) -> PipelineConfig:
     """Offline replay never resets the chain: scans come in order, a gap is not a reason to lose
     track (a skipped scan simply makes the next pair span two frames)."""
-    return PipelineConfig(preprocess=preprocess or PreprocessConfig(), seed=seed, max_time_gap=0.0,
-                          reset_on_backwards=False)
+    return PipelineConfig(preprocess=preprocess or PreprocessConfig(), seed=seed, samplings=samplings,
+                          max_time_gap=0.0, reset_on_backwards=False)
 
 
 @dataclass
@@ -167,15 +168,6 @@ def pair_errors_of(run: MethodRun, gt: list[np.ndarray]) -> metrics.PairErrors:
     return metrics.pair_errors(metrics.relative_motions(np.stack(run.poses)), metrics.relative_motions(gt_kept))
 
 
-def evaluate_registrar(registrar: Registrar, reader: SequenceReader, preprocess: PreprocessConfig | None = None,
-                       seed: int = 0, perturbation: Perturbation = Perturbation(),
-                       progress: bool = False) -> dict[str, object]:
-    """Metrics of one registrar on one sequence through the shared pipeline (for validation)."""
-    method = PipelineMethod(MODEL_METHOD, registrar, replay_pipeline_config(preprocess, seed))
-    run, gt = run_method(method, reader, len(reader), perturbation, seed, 0, progress)
-    return evaluate_run(run, gt)
-
-
 # ----------------------------------------------------------------------------------------------
 # CLI
 # ----------------------------------------------------------------------------------------------
@@ -239,6 +231,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--out", help="output directory (trajectories, metrics.json, plots)")
     out.add_argument("--overwrite", action="store_true", help="replace an existing --out directory")
     out.add_argument("--seed", type=int, default=0, help="seed for point sampling and perturbations")
+    out.add_argument("--samplings", type=int, default=PipelineConfig.samplings,
+                     help="model: K samplings per scan, registrations averaged (default %(default)s; cost x K)")
     out.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -359,15 +353,19 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--robustness sweeps the noise levels itself; drop --noise-sigma")
     out = _check_out(args)
     names = _method_names(args)
+    if not 1 <= args.samplings <= 16:
+        raise UserError(f"--samplings must be in [1, 16], got {args.samplings}")
     registrar, model_pre, model_info = (None, None, None)
     if MODEL_METHOD in names:  # before the input: a missing model fails before a demo simulation
         registrar, model_pre, model_info = _load_model(args)
+        model_info["samplings"] = args.samplings
     factory, input_info = _open_input(args)
     cuda = str(getattr(registrar, "device", args.device)).startswith("cuda")
 
     def make(name: str) -> OdometryMethod:
         if name == MODEL_METHOD:
-            return PipelineMethod(name, registrar, replay_pipeline_config(model_pre, args.seed), cuda=cuda)
+            return PipelineMethod(name, registrar, replay_pipeline_config(model_pre, args.seed, args.samplings),
+                                  cuda=cuda)
         if name == "icp":
             from pointdifformer_ros.baselines import SmallGicpRegistrar, icp_pipeline_config
 
