@@ -19,7 +19,7 @@ the pose of scan k in scan k-1's frame, as the pipeline's ``Registration``):
 * Motion fit (extra keys ``tx_bias_cm``, ``tx_corr``): mean signed forward (x) translation error and
   the correlation of estimated with true forward translation over the pairs. A learned model that
   regresses a typical motion instead of registering shows as a bias and a low correlation even where
-  its RMSE looks moderate (``tx_corr`` is None when the true motion hardly varies).
+  its RMSE looks moderate (``tx_corr`` is None when the true forward motion varies by < 5 cm).
 * ATE: RMSE of position residuals after the least-squares SE(3) (no scale) Umeyama alignment of
   the estimated positions to the ground-truth ones.
 """
@@ -242,7 +242,7 @@ def motion_fit(est_rel: np.ndarray, gt_rel: np.ndarray) -> dict[str, float | Non
     if not len(gt_x):
         return {"tx_bias_cm": None, "tx_corr": None}
     corr = None
-    if gt_x.std() > 1e-3 and est_x.std() > 0:  # > 1 mm spread, else the correlation is noise
+    if gt_x.std() > 0.05 and est_x.std() > 0:  # > 5 cm spread, else the correlation measures noise
         corr = float(np.corrcoef(est_x, gt_x)[0, 1])
     return {"tx_bias_cm": float(np.mean(est_x - gt_x) * 100.0), "tx_corr": corr}
 
