@@ -57,7 +57,7 @@ from std_srvs.srv import Trigger
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import invert
-from pointdifformer_ros.pipeline import (OdometryPipeline, PipelineConfig, Registrar, StepResult,
+from pointdifformer_ros.pipeline import (MAX_SAMPLINGS, OdometryPipeline, PipelineConfig, Registrar, StepResult,
                                          covariance_from_quality)
 from pointdifformer_ros.pointcloud2 import read_scan, stamp_to_ns
 from pointdifformer_ros.preprocess import PreprocessConfig
@@ -111,7 +111,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               int_range=(1, 1 << 20)),
     ParamSpec("seed", _PIPE.seed, "point sampling seed (the same for every scan)", int_range=(0, 2**31 - 1)),
     ParamSpec("samplings", _PIPE.samplings, "independent samplings per scan, registrations averaged (cost x K)",
-              int_range=(1, 16)),
+              int_range=(1, MAX_SAMPLINGS)),
     ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
     ParamSpec("base_frame", "base_link", "robot frame the odometry is expressed for"),
     ParamSpec("lidar_frame", "", "LiDAR frame; empty = the cloud's header.frame_id"),

@@ -15,7 +15,7 @@ from typing import Protocol
 
 import numpy as np
 
-from pointdifformer_ros.errors import ScanError
+from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import make_pose
 from pointdifformer_ros.preprocess import PreprocessConfig, preprocess_samplings
 
@@ -40,6 +40,9 @@ class Registrar(Protocol):
         """Pose of the current scan in the previous scan's frame."""
 
 
+MAX_SAMPLINGS = 16
+
+
 @dataclass
 class PipelineConfig:
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
@@ -47,6 +50,10 @@ class PipelineConfig:
     samplings: int = 1  # independent samplings per scan whose registrations are averaged
     max_time_gap: float = 1.0  # seconds; a larger forward jump resets the chain (<= 0 disables)
     reset_on_backwards: bool = True  # a stamp going backwards resets the chain (else the scan is skipped)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.samplings <= MAX_SAMPLINGS:
+            raise UserError(f"samplings must be in [1, {MAX_SAMPLINGS}], got {self.samplings}")
 
 
 @dataclass
@@ -82,7 +89,7 @@ class OdometryPipeline:
         """Run one scan. Raises ScanError (chain untouched) when the scan cannot be used."""
         event = self._check_stamp(stamp)
         t0 = time.perf_counter()
-        seeds = range(self.config.seed, self.config.seed + max(1, self.config.samplings))
+        seeds = range(self.config.seed, self.config.seed + self.config.samplings)
         sampled = preprocess_samplings(points, self.config.preprocess, seeds)
         t1 = time.perf_counter()
         encoded = [self.registrar.encode(s) for s in sampled]
@@ -93,11 +100,11 @@ class OdometryPipeline:
             return StepResult(stamp, np.eye(4), self.pose, 1.0, True, event, timings)
         regs = [self.registrar.register(p, c) for p, c in zip(self._previous, encoded)]
         timings["register"] = (time.perf_counter() - t2) * 1e3
-        good = [r for r in regs if r.valid and np.all(np.isfinite(make_pose(r.rotation, r.translation)))]
+        good = [r for r in regs if r.valid and np.isfinite(r.rotation).all() and np.isfinite(r.translation).all()]
         if not good:
             raise ScanError("registration invalid (degenerate correspondences); scan skipped, chain kept")
         relative = average_registrations(good)
-        quality = float(np.mean([r.quality for r in good])) * len(good) / len(regs)
+        quality = sum(float(r.quality) for r in good) / len(regs)  # an invalid sampling counts as quality 0
         self._pose = self._pose @ relative
         self._accept(stamp, encoded)
         return StepResult(stamp, relative, self.pose, quality, False, None, timings)

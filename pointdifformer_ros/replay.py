@@ -30,7 +30,7 @@ import numpy as np
 from pointdifformer_ros import metrics
 from pointdifformer_ros.datasets.base import Frame, SequenceReader
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.pipeline import OdometryPipeline, PipelineConfig, Registrar
+from pointdifformer_ros.pipeline import MAX_SAMPLINGS, OdometryPipeline, PipelineConfig, Registrar
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.robustness import PAPER_CROP_BOX, PAPER_NOISE_SIGMAS, Perturbation, frame_rng
 
@@ -353,8 +353,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--robustness sweeps the noise levels itself; drop --noise-sigma")
     out = _check_out(args)
     names = _method_names(args)
-    if not 1 <= args.samplings <= 16:
-        raise UserError(f"--samplings must be in [1, 16], got {args.samplings}")
+    if not 1 <= args.samplings <= MAX_SAMPLINGS:
+        raise UserError(f"--samplings must be in [1, {MAX_SAMPLINGS}], got {args.samplings}")
     registrar, model_pre, model_info = (None, None, None)
     if MODEL_METHOD in names:  # before the input: a missing model fails before a demo simulation
         registrar, model_pre, model_info = _load_model(args)

@@ -78,3 +78,11 @@ def test_average_of_rigid_transforms():
     np.testing.assert_allclose(mean[:3, 3], [2.0, 0, 0])
     one = average_registrations([Registration(a, np.array([1.0, 2, 3]), 1, True)])
     np.testing.assert_allclose(one[:3, :3], a) and np.testing.assert_allclose(one[:3, 3], [1, 2, 3])
+
+
+@pytest.mark.parametrize("samplings", [0, 17])
+def test_samplings_out_of_range_is_a_user_error(samplings):
+    from pointdifformer_ros.errors import UserError
+
+    with pytest.raises(UserError, match=r"samplings must be in \[1, 16\]"):
+        PipelineConfig(samplings=samplings)

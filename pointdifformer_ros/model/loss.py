@@ -93,7 +93,6 @@ class PointDifformerLoss(nn.Module):
             }
         return loss, logs
 
-
     def _correspondence_terms(self, output: dict[str, torch.Tensor], src_points: torch.Tensor,
                               ref_points: torch.Tensor, rotation_gt: torch.Tensor,
                               translation_gt: torch.Tensor) -> dict[str, torch.Tensor]:
