@@ -17,9 +17,10 @@ from pointdifformer_ros.model.diagnostics import reversal_loop_cm, shift_respons
 from pointdifformer_ros.pipeline import OdometryPipeline
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
-# Bars with a margin to what the shipped model measures here (shift response 0.71, loop median 49 cm,
-# RTE RMSE 0.45 of the motion). The first release candidate, which regressed "about 1 m forward",
-# measured shift response 0.30 and a loop median of 160 cm; a zero-motion guess has RTE 1.0 of the motion.
+# Bars with a margin to what the shipped model measures in these tests (shift response 0.71, loop median
+# 49 cm, RTE RMSE 0.45 of the motion). The first release candidate, which regressed "about 1 m forward",
+# fails both diagnostics (on the model card's held-out sequence: 0.32 and 165 cm); a zero-motion guess has
+# RTE 1.0 of the motion.
 SHIFT_RESPONSE_MIN = 0.55
 LOOP_MEDIAN_MAX_CM = 100.0
 MOTION_FRACTION_MAX = 0.6

@@ -8,8 +8,9 @@
 
 Two optional ground-truth correspondence terms (not in the paper; off by default) supervise the
 matching directly. L_total alone reaches the features only through the SVD's pose, and a short
-training run then learns a motion prior instead of matching (measured on the step-3000 model:
-forward translation estimates 0.97 +- 0.17 m for true motions 0.42 +- 0.43 m, correlation 0.29):
+training run then learns a motion prior instead of matching (the step-3000 model of the first release:
+forward bias +55 cm per pair and correlation 0.29 with the true motion on the held-out sequence of
+MODEL_CARD.md):
 
     L_match   = cross-entropy of softmax_j(logits_ij) against q_ij ~ exp(-|R_gt x_i + t_gt - y_j|^2 / s^2),
                 over source points with a reference point within ``matching_radius``
