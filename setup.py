@@ -27,7 +27,7 @@ setup(
     entry_points={
         "console_scripts": [
             "pointdifformer = pointdifformer_ros.cli:main",
-            "odometry_node = pointdifformer_ros.node:main",
+            "odometry_node = pointdifformer_ros.ros.node:main",
         ],
     },
 )

@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pointdifformer_ros import metrics
-from pointdifformer_ros.baselines import IcpConfig, KissIcpOdometry, SmallGicpRegistrar, icp_pipeline_config
+from pointdifformer_ros.evaluation import metrics
+from pointdifformer_ros.evaluation.baselines import IcpConfig, KissIcpOdometry, SmallGicpRegistrar, icp_pipeline_config
 from pointdifformer_ros.errors import ScanError
 from pointdifformer_ros.geometry import make_pose, relative
-from pointdifformer_ros.pipeline import OdometryPipeline
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline
 from pointdifformer_ros.preprocess import PreprocessConfig
 from test_replay_world import make_frames
 

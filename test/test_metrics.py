@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pointdifformer_ros import metrics
+from pointdifformer_ros.evaluation import metrics
 from pointdifformer_ros.geometry import make_pose
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from pointdifformer_ros.model.diagnostics import main, reversal_loop_cm, shift_response
-from pointdifformer_ros.pipeline import Registration
+from pointdifformer_ros.registration import Registration
 
 
 class CentroidRegistrar:

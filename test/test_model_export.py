@@ -22,7 +22,7 @@ from pointdifformer_ros.model.export import export_model, with_precision
 from pointdifformer_ros.model.hks import heat_kernel_signature
 from pointdifformer_ros.model.loss import PointDifformerLoss
 from pointdifformer_ros.model.pointdifformer import PointDifformer
-from pointdifformer_ros.pipeline import OdometryPipeline, PipelineConfig
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 from pointdifformer_ros.preprocess import PreprocessConfig, preprocess
 
 N = 128

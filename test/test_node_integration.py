@@ -23,7 +23,7 @@ from test_node_support import (ROOT, Recorder, cli_command, make_cloud, node_com
                                subprocess_env)
 
 from pointdifformer_ros.geometry import invert  # noqa: E402
-from pointdifformer_ros.ros_conversions import extrinsic_from_list, matrix_from_pose_msg  # noqa: E402
+from pointdifformer_ros.ros.conversions import extrinsic_from_list, matrix_from_pose_msg  # noqa: E402
 
 SHIPPED = ROOT / "pointdifformer_ros" / "models" / "pointdifformer.pt2"
 N_SCANS = 12
@@ -81,8 +81,8 @@ def offline(sim_bag, model_path, model_points):
     """(stamps ns, LiDAR poses) from OdometryPipeline run directly on the bag: the replay path."""
     from pointdifformer_ros.datasets import open_sequence
     from pointdifformer_ros.model.runtime import load_registrar
-    from pointdifformer_ros.node import NodeSettings
-    from pointdifformer_ros.pipeline import OdometryPipeline
+    from pointdifformer_ros.ros.node import NodeSettings
+    from pointdifformer_ros.odometry.pipeline import OdometryPipeline
 
     import torch
 

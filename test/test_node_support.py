@@ -26,7 +26,7 @@ os.environ.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in favour of the discov
 def node_command() -> list[str]:
     """The ``odometry_node`` console script next to this Python (a venv), else ``python -m``."""
     script = VENV_BIN / "odometry_node"
-    return [str(script)] if script.is_file() else [sys.executable, "-m", "pointdifformer_ros.node"]
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "pointdifformer_ros.ros.node"]
 
 
 def cli_command() -> list[str]:

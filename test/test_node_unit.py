@@ -23,14 +23,15 @@ import rclpy  # noqa: E402  (after test_node_support pinned the ROS domain)
 from rclpy.context import Context  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
-from pointdifformer_ros import node as node_module  # noqa: E402
+from pointdifformer_ros.ros import node as node_module  # noqa: E402
 from pointdifformer_ros.errors import ScanError, UserError  # noqa: E402
 from pointdifformer_ros.geometry import invert, make_pose, rotation_from_quaternion  # noqa: E402
 from pointdifformer_ros.preprocess import PreprocessConfig  # noqa: E402
-from pointdifformer_ros.node import (PARAMETER_NAMES, PARAMETERS, LatestQueue, NodeSettings,  # noqa: E402
+from pointdifformer_ros.ros.node import (PARAMETER_NAMES, PARAMETERS, LatestQueue, NodeSettings,  # noqa: E402
                                      OdometryNode, _WarnLimiter)
-from pointdifformer_ros.pipeline import Registration, covariance_from_quality  # noqa: E402
-from pointdifformer_ros.ros_conversions import (body_twist, matrix_from_pose_msg,  # noqa: E402
+from pointdifformer_ros.odometry.pipeline import covariance_from_quality  # noqa: E402
+from pointdifformer_ros.registration import Registration  # noqa: E402
+from pointdifformer_ros.ros.conversions import (body_twist, matrix_from_pose_msg,  # noqa: E402
                                                 matrix_from_transform_msg, to_rclpy)
 
 YAML_PATH = ROOT / "config" / "pointdifformer.yaml"
@@ -406,7 +407,7 @@ class _FakeTf2:
 def test_tf_broadcast_and_extrinsic_from_tf(ros, monkeypatch, invert_tf):
     from geometry_msgs.msg import TransformStamped
 
-    from pointdifformer_ros.ros_conversions import transform_msg
+    from pointdifformer_ros.ros.conversions import transform_msg
 
     tf = TransformStamped()
     tf.transform = transform_msg(EXTRINSIC)

@@ -16,7 +16,7 @@ from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC, POINTS_TOPIC, F
 from pointdifformer_ros.datasets.writers import write_bag  # noqa: E402
 from pointdifformer_ros.errors import UserError  # noqa: E402
 from pointdifformer_ros.geometry import make_pose  # noqa: E402
-from pointdifformer_ros.play import plan_routes  # noqa: E402
+from pointdifformer_ros.ros.play import plan_routes  # noqa: E402
 from pointdifformer_ros.pointcloud2 import read_cloud  # noqa: E402
 
 N_SCANS = 8

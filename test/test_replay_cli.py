@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pointdifformer_ros import cli, metrics
+from pointdifformer_ros import cli
+from pointdifformer_ros.evaluation import metrics
 from pointdifformer_ros.datasets.base import Frame
 from pointdifformer_ros.datasets.kitti import write_kitti_sequence
 from pointdifformer_ros.datasets.poses import write_tum

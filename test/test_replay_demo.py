@@ -6,15 +6,17 @@ import json
 
 import pytest
 
-from pointdifformer_ros import cli, replay
+from pointdifformer_ros import cli
+from pointdifformer_ros.evaluation import replay
+from pointdifformer_ros.simulator import demo
 
-SMALL_DEMO = {**replay.DEMO_SIM, "frames": 4}  # the real demo has 200 scans; same code path
+SMALL_DEMO = {**demo.DEMO_SIM, "frames": 4}  # the real demo has 200 scans; same code path
 
 
 @pytest.fixture
 def small_demo(tmp_path, monkeypatch):
     monkeypatch.setenv("POINTDIFFORMER_ROS_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setattr(replay, "DEMO_SIM", SMALL_DEMO)
+    monkeypatch.setattr(demo, "DEMO_SIM", SMALL_DEMO)
     return tmp_path / "cache"
 
 
@@ -41,8 +43,8 @@ def test_demo_simulates_once_then_uses_the_cache(small_demo, tmp_path, capsys):
 
 
 def test_demo_cache_key_follows_the_config():
-    assert replay._demo_key(SMALL_DEMO) != replay._demo_key({**SMALL_DEMO, "seed": 1})
-    assert replay._demo_key(SMALL_DEMO) == replay._demo_key(dict(SMALL_DEMO))
+    assert demo._demo_key(SMALL_DEMO) != demo._demo_key({**SMALL_DEMO, "seed": 1})
+    assert demo._demo_key(SMALL_DEMO) == demo._demo_key(dict(SMALL_DEMO))
 
 
 def test_demo_defaults_to_model_and_kiss():

@@ -11,11 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pointdifformer_ros import cli, metrics, replay
+from pointdifformer_ros import cli
+from pointdifformer_ros.evaluation import metrics
+from pointdifformer_ros.evaluation import replay
 from pointdifformer_ros.datasets import open_sequence
 from pointdifformer_ros.datasets.kitti import write_kitti_sequence
 from pointdifformer_ros.model.runtime import load_registrar, shipped_model_path
-from pointdifformer_ros.pipeline import OdometryPipeline
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline
 from test_replay_world import make_frames
 
 

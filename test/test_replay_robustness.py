@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pointdifformer_ros import robustness as rb
+from pointdifformer_ros.evaluation import robustness as rb
 
 
 @pytest.fixture

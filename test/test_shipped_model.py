@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pointdifformer_ros import metrics
+from pointdifformer_ros.evaluation import metrics
 from pointdifformer_ros.model.runtime import load_registrar, shipped_model_path
 from pointdifformer_ros.model.diagnostics import reversal_loop_cm, shift_response
-from pointdifformer_ros.pipeline import OdometryPipeline
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
 # Bars with a margin to what the shipped model measures in these tests (shift response 0.71, loop median

@@ -139,7 +139,7 @@ def test_loss_and_errors_decrease_on_a_handful_of_pairs(data_root, tmp_path):
     assert abs(float(rows[-1]["eta_p"])) > 1e-2 and abs(float(rows[-1]["gamma_t"])) > 1e-2
     # validation (eval mode) beats predicting no motion, whose error is the ~0.8 m step itself
     from test_training_data import synthetic_poses
-    from pointdifformer_ros.metrics import relative_motions
+    from pointdifformer_ros.evaluation.metrics import relative_motions
 
     identity_cm = 100 * np.sqrt(np.mean(np.sum(relative_motions(synthetic_poses(6))[:, :3, 3] ** 2, axis=1)))
     assert result.val["rte_norm_rmse_cm"] < 0.85 * identity_cm and result.val["rr_5deg_2m"] == 1.0

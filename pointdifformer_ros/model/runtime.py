@@ -17,7 +17,7 @@ from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.model.artifact import load_artifact
 from pointdifformer_ros.model.config import HKSConfig
 from pointdifformer_ros.model.hks import heat_kernel_signature
-from pointdifformer_ros.pipeline import Registration
+from pointdifformer_ros.registration import Registration
 
 
 def shipped_model_path() -> Path:

@@ -40,7 +40,7 @@ def kiss_icp_poses(frames: Iterable[Frame], deskew: bool | None = None) -> tuple
     ground truth is moved half a sweep on (see the module docstring) and the last frame dropped.
     The estimate is anchored at the first frame's ground truth, so both share the world frame.
     """
-    from pointdifformer_ros.baselines import KissConfig, KissIcpOdometry
+    from pointdifformer_ros.evaluation.baselines import KissConfig, KissIcpOdometry
 
     odo = KissIcpOdometry(KissConfig(deskew=deskew))
     est, gt, timed = [], [], []
@@ -61,7 +61,7 @@ def kiss_icp_poses(frames: Iterable[Frame], deskew: bool | None = None) -> tuple
 
 def segment_lengths(gt: np.ndarray) -> tuple[float, ...]:
     """Devkit lengths that fit the path; 25/50/75 m when the path is shorter than 100 m."""
-    from pointdifformer_ros.metrics import KITTI_LENGTHS, trajectory_distances
+    from pointdifformer_ros.evaluation.metrics import KITTI_LENGTHS, trajectory_distances
 
     path = float(trajectory_distances(gt)[-1])
     fitting = tuple(length for length in KITTI_LENGTHS if length < path)
@@ -70,7 +70,7 @@ def segment_lengths(gt: np.ndarray) -> tuple[float, ...]:
 
 def drift(est: np.ndarray, gt: np.ndarray) -> dict[str, float]:
     """t_rel [%] and r_rel [deg/100 m] over devkit segments (see :func:`segment_lengths`)."""
-    from pointdifformer_ros.metrics import kitti_devkit_errors, trajectory_distances
+    from pointdifformer_ros.evaluation.metrics import kitti_devkit_errors, trajectory_distances
 
     lengths = segment_lengths(gt)
     if not lengths:

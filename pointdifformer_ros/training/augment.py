@@ -1,6 +1,6 @@
 """Scan augmentations for training, applied to the raw scan before preprocessing.
 
-Noise, the crop and dropout reuse the replay tool's perturbations (``pointdifformer_ros.robustness``),
+Noise, the crop and dropout reuse the replay tool's perturbations (``pointdifformer_ros.evaluation.robustness``),
 so training sees the very corruption the robustness evaluation applies. Rain-like clutter is
 added here. Each augmentation fires with its own probability; the order is crop -> dropout ->
 rain -> noise (as ``robustness.Perturbation``: removal first, noise last, clutter noised too).
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pointdifformer_ros.robustness import PAPER_CROP_BOX, crop_mask, dropout_mask, gaussian_noise
+from pointdifformer_ros.evaluation.robustness import PAPER_CROP_BOX, crop_mask, dropout_mask, gaussian_noise
 from pointdifformer_ros.training.config import AugmentConfig, RainAug
 
 # The paper's crop: a 25 m x 15 m region of the 60 m x 30 m area around the sensor.

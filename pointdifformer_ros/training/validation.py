@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from pointdifformer_ros.metrics import pair_errors, pair_metrics
+from pointdifformer_ros.evaluation.metrics import pair_errors, pair_metrics
 from pointdifformer_ros.training import ddp
 from pointdifformer_ros.training.data import PairDataset
 

@@ -1,10 +1,10 @@
 """``pointdifformer replay``: run odometry on a recorded or simulated sequence and evaluate it.
 
 Every method sees the same scans (and the same perturbed scans, seeded per frame). The model and
-the ``icp`` baseline run through :class:`~pointdifformer_ros.pipeline.OdometryPipeline`, the
+the ``icp`` baseline run through :class:`~pointdifformer_ros.odometry.pipeline.OdometryPipeline`, the
 exact code the ROS node runs; ``kiss-icp`` runs its own scan-to-map loop on the raw scans.
 Accuracy numbers are deterministic for a given input, model and seed; only the runtime keys
-(:data:`~pointdifformer_ros.metrics.TIMING_KEYS`) vary between runs.
+(:data:`~pointdifformer_ros.evaluation.metrics.TIMING_KEYS`) vary between runs.
 
 With no input the embedded demo runs: a fixed-seed simulated urban HDL-64E sequence (cached
 under the user cache directory), the shipped model and KISS-ICP beside it.
@@ -27,12 +27,13 @@ from typing import Callable, Iterable, Protocol
 
 import numpy as np
 
-from pointdifformer_ros import metrics
+from pointdifformer_ros.evaluation import metrics
 from pointdifformer_ros.datasets.base import Frame, SequenceReader
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.pipeline import MAX_SAMPLINGS, OdometryPipeline, PipelineConfig, Registrar
+from pointdifformer_ros.odometry.pipeline import MAX_SAMPLINGS, OdometryPipeline, PipelineConfig, Registrar
 from pointdifformer_ros.preprocess import PreprocessConfig
-from pointdifformer_ros.robustness import PAPER_CROP_BOX, PAPER_NOISE_SIGMAS, Perturbation, frame_rng
+from pointdifformer_ros.simulator import demo
+from pointdifformer_ros.evaluation.robustness import PAPER_CROP_BOX, PAPER_NOISE_SIGMAS, Perturbation, frame_rng
 
 MODEL_METHOD = "pointdifformer"
 # Scans excluded from runtime statistics: the first only encodes; the second is the first
@@ -72,7 +73,7 @@ class KissMethod:
     cuda = False
 
     def __init__(self) -> None:
-        from pointdifformer_ros.baselines import KissIcpOdometry
+        from pointdifformer_ros.evaluation.baselines import KissIcpOdometry
 
         self.name = "kiss-icp"
         self.odometry = KissIcpOdometry()
@@ -240,7 +241,7 @@ def _open_input(args: argparse.Namespace) -> tuple[Callable[[], SequenceReader],
     from pointdifformer_ros.datasets import detect_kind, open_sequence
 
     if args.input is None:
-        path = demo_sequence(progress=not args.no_progress)
+        path = demo.demo_sequence(progress=not args.no_progress)
         kind = "demo"
         options: dict[str, object] = {}
     else:
@@ -262,7 +263,7 @@ def _open_input(args: argparse.Namespace) -> tuple[Callable[[], SequenceReader],
         raise UserError(f"{path} has no ground truth{hint}; replay evaluates against it")
     if len(reader) < 2:
         raise UserError(f"{path} has {len(reader)} scan(s) in the chosen range; replay needs at least 2")
-    name = (f"demo {DEMO_SIM['preset']} {DEMO_SIM['sensor']} seed {DEMO_SIM['seed']}" if kind == "demo"
+    name = (f"demo {demo.DEMO_SIM['preset']} {demo.DEMO_SIM['sensor']} seed {demo.DEMO_SIM['seed']}" if kind == "demo"
             else getattr(reader, "name", path.name))
     info = {"path": str(path), "kind": kind, "name": name, "frames": len(reader),
             "start": args.start, "limit": args.limit,
@@ -367,7 +368,7 @@ def run(args: argparse.Namespace) -> int:
             return PipelineMethod(name, registrar, replay_pipeline_config(model_pre, args.seed, args.samplings),
                                   cuda=cuda)
         if name == "icp":
-            from pointdifformer_ros.baselines import SmallGicpRegistrar, icp_pipeline_config
+            from pointdifformer_ros.evaluation.baselines import SmallGicpRegistrar, icp_pipeline_config
 
             return PipelineMethod(name, SmallGicpRegistrar(), icp_pipeline_config(base=model_pre, seed=args.seed))
         return KissMethod()
@@ -508,7 +509,7 @@ def trajectory_filenames(method: str) -> tuple[str, str]:
 
 def _write_outputs(out: Path, doc: dict[str, object], runs: dict[str, MethodRun], gt: list[np.ndarray],
                    input_info: dict[str, object]) -> None:
-    from pointdifformer_ros import plots
+    from pointdifformer_ros.evaluation import plots
     from pointdifformer_ros.datasets.poses import write_kitti_poses, write_tum
 
     first = int(input_info["start"])  # type: ignore[arg-type]
@@ -532,63 +533,3 @@ def _write_outputs(out: Path, doc: dict[str, object], runs: dict[str, MethodRun]
         plots.plot_errors_over_time(tmp / "errors_over_time.png", frames, errors)
 
     _atomic_dir(out, fill)
-
-
-# ----------------------------------------------------------------------------------------------
-# The embedded demo
-# ----------------------------------------------------------------------------------------------
-# A fixed-seed urban HDL-64E sequence on a random smooth trajectory (no ../shared data needed):
-# 200 scans, ~175 m, enough for the KITTI devkit's 100 m segments. Training must hold this seed out.
-DEMO_SIM = {"preset": "urban", "sensor": "hdl64", "frames": 200, "seed": 9001, "trajectory": "random"}
-
-
-def cache_root() -> Path:
-    """$POINTDIFFORMER_ROS_CACHE, else $XDG_CACHE_HOME/pointdifformer_ros, else ~/.cache/pointdifformer_ros."""
-    explicit = os.environ.get("POINTDIFFORMER_ROS_CACHE")
-    if explicit:
-        return Path(explicit)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "pointdifformer_ros"
-
-
-def _demo_key(config: dict[str, object]) -> str:
-    """Cache key: the sim config, the package version and the simulator's source, so a changed
-    simulator never serves a stale sequence."""
-    import hashlib
-
-    import pointdifformer_ros
-    from pointdifformer_ros import simulator
-
-    digest = hashlib.sha256(json.dumps({**config, "version": pointdifformer_ros.__version__},
-                                       sort_keys=True).encode())
-    for src in sorted(Path(simulator.__file__).parent.glob("*.py")):
-        digest.update(src.name.encode() + b"\0" + src.read_bytes())
-    return digest.hexdigest()[:16]
-
-
-def demo_sequence(progress: bool = True, config: dict[str, object] | None = None) -> Path:
-    """Path of the demo's KITTI-layout sequence, simulating it into the cache the first time."""
-    from pointdifformer_ros.simulator.simulate import SimConfig, write_simulation
-
-    config = dict(DEMO_SIM if config is None else config)
-    root = cache_root()
-    path = root / f"demo-{config['preset']}-{config['sensor']}-{_demo_key(config)}"
-    if (path / "sequences" / "00" / "velodyne").is_dir() and (path / "poses" / "00.txt").is_file():
-        return path
-    try:
-        root.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"cannot create the cache directory {root}: {exc.strerror}") from None
-    print(f"simulating the demo sequence ({config['frames']} {config['sensor']} scans, once; cached in {path})",
-          file=sys.stderr)
-    tmp = Path(tempfile.mkdtemp(prefix=".demo-", suffix=".partial", dir=root))
-    try:
-        write_simulation(tmp, SimConfig(**config), "kitti", progress=progress)  # type: ignore[arg-type]
-        try:
-            os.replace(tmp, path)
-        except OSError:  # another run finished first: use its copy
-            if not (path / "poses" / "00.txt").is_file():
-                raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return path

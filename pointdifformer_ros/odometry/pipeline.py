@@ -11,33 +11,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Protocol
-
 import numpy as np
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import make_pose
 from pointdifformer_ros.preprocess import PreprocessConfig, preprocess_samplings
-
-
-@dataclass
-class Registration:
-    """Rigid transform mapping the current scan into the previous scan's frame."""
-
-    rotation: np.ndarray  # (3, 3)
-    translation: np.ndarray  # (3,)
-    quality: float  # in [0, 1]; higher is better; used as a covariance proxy
-    valid: bool  # False when the solver saw degenerate input
-
-
-class Registrar(Protocol):
-    """What the pipeline needs from a model: per-scan encoding and pairwise registration."""
-
-    def encode(self, points: np.ndarray) -> object:
-        """Encode one preprocessed scan, (N, 3) float32, into cached features."""
-
-    def register(self, previous: object, current: object) -> Registration:
-        """Pose of the current scan in the previous scan's frame."""
+from pointdifformer_ros.registration import Registrar, Registration
 
 
 MAX_SAMPLINGS = 16

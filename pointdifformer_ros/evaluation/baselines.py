@@ -1,7 +1,7 @@
 """Classic LiDAR odometry baselines for ``pointdifformer replay --baseline``.
 
-* ``icp``: scan-to-scan GICP (small_gicp) as a :class:`~pointdifformer_ros.pipeline.Registrar`, so
-  it runs through the same :class:`~pointdifformer_ros.pipeline.OdometryPipeline` as the model;
+* ``icp``: scan-to-scan GICP (small_gicp) as a :class:`~pointdifformer_ros.odometry.pipeline.Registrar`, so
+  it runs through the same :class:`~pointdifformer_ros.odometry.pipeline.OdometryPipeline` as the model;
   the pipeline's preprocessing does the range crop and a 0.5 m voxel grid (see
   :func:`icp_pipeline_config`), small_gicp estimates covariances on the result.
 * ``kiss-icp``: KISS-ICP (pip ``kiss-icp``) is scan-to-map with its own preprocessing and motion
@@ -19,7 +19,8 @@ import numpy as np
 
 from pointdifformer_ros.errors import ScanError
 from pointdifformer_ros.geometry import invert
-from pointdifformer_ros.pipeline import PipelineConfig, Registration
+from pointdifformer_ros.odometry.pipeline import PipelineConfig
+from pointdifformer_ros.registration import Registration
 from pointdifformer_ros.preprocess import PreprocessConfig
 
 BASELINES = ("icp", "kiss-icp")

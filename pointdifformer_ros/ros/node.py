@@ -1,6 +1,6 @@
 """ROS 2 LiDAR odometry node ``pointdifformer`` (executable ``odometry_node``).
 
-A thin rclpy adapter over :class:`pointdifformer_ros.pipeline.OdometryPipeline`, the code the
+A thin rclpy adapter over :class:`pointdifformer_ros.odometry.pipeline.OdometryPipeline`, the code the
 offline replay runs, so live and offline poses agree.
 
 Subscribes ``points`` (sensor_msgs/PointCloud2; remap it). The callback only enqueues the
@@ -57,11 +57,11 @@ from std_srvs.srv import Trigger
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import invert
-from pointdifformer_ros.pipeline import (MAX_SAMPLINGS, OdometryPipeline, PipelineConfig, Registrar, StepResult,
+from pointdifformer_ros.odometry.pipeline import (MAX_SAMPLINGS, OdometryPipeline, PipelineConfig, Registrar, StepResult,
                                          covariance_from_quality)
 from pointdifformer_ros.pointcloud2 import read_scan, stamp_to_ns
 from pointdifformer_ros.preprocess import PreprocessConfig
-from pointdifformer_ros.ros_conversions import (body_twist, copy_stamp, extrinsic_from_list, lidar_to_base,
+from pointdifformer_ros.ros.conversions import (body_twist, copy_stamp, extrinsic_from_list, lidar_to_base,
                                                 matrix_from_transform_msg, pose_msg, transform_covariance,
                                                 transform_msg, twist_msg)
 

@@ -11,7 +11,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from pointdifformer_ros.metrics import PairErrors
+from pointdifformer_ros.evaluation.metrics import PairErrors
 
 _GT_STYLE = {"color": "black", "linewidth": 2.0, "label": "ground truth"}
 

@@ -96,7 +96,7 @@ class _Player:
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
 
-        from pointdifformer_ros.ros_conversions import message_class
+        from pointdifformer_ros.ros.conversions import message_class
 
         self.context = Context()
         # Python's own SIGINT handling: Ctrl-C raises KeyboardInterrupt here, the CLI reports it.
@@ -151,7 +151,7 @@ class _Player:
         if self.is_ros2:
             data = rawdata if isinstance(rawdata, bytes) else bytes(rawdata)  # the recorded CDR as is
         else:
-            from pointdifformer_ros.ros_conversions import to_rclpy
+            from pointdifformer_ros.ros.conversions import to_rclpy
 
             data = to_rclpy(self.reader.deserialize(rawdata, connection.msgtype), self.classes[connection.topic])
         self.publishers[connection.topic].publish(data)

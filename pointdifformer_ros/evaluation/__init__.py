@@ -1,0 +1,1 @@
+"""Evaluation: replay runners, baselines, metrics, robustness perturbations, plots, reports."""

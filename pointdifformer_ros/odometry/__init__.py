@@ -1,0 +1,1 @@
+"""Odometry: the scan -> pose pipeline and its map refinement (no ROS)."""

@@ -1,0 +1,27 @@
+"""What a registrar is and returns: the contract between the model (or ICP) and the odometry."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass
+class Registration:
+    """Rigid transform mapping the current scan into the previous scan's frame."""
+
+    rotation: np.ndarray  # (3, 3)
+    translation: np.ndarray  # (3,)
+    quality: float  # in [0, 1]; higher is better; used as a covariance proxy
+    valid: bool  # False when the solver saw degenerate input
+
+
+class Registrar(Protocol):
+    """What the pipeline needs from a model: per-scan encoding and pairwise registration."""
+
+    def encode(self, points: np.ndarray) -> object:
+        """Encode one preprocessed scan, (N, 3) float32, into cached features."""
+
+    def register(self, previous: object, current: object) -> Registration:
+        """Pose of the current scan in the previous scan's frame."""
