@@ -60,3 +60,83 @@ def is_rigid(pose: np.ndarray, tol: float = 1e-6) -> bool:
     r = pose[:3, :3]
     return bool(np.allclose(r @ r.T, np.eye(3), atol=tol) and abs(np.linalg.det(r) - 1) < tol
                 and np.allclose(pose[3], [0, 0, 0, 1], atol=tol))
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """3x3 cross-product matrix of a 3-vector."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def se3_log(pose: np.ndarray) -> np.ndarray:
+    """Twist xi = (v, w) with pose = exp(xi): v = V(w)^-1 t with V the SO(3) left Jacobian."""
+    rotvec = Rotation.from_matrix(pose[:3, :3]).as_rotvec()
+    theta = float(np.linalg.norm(rotvec))
+    w = skew(rotvec)
+    if theta < 1e-6:  # series expansion of V^-1 near zero
+        v_inv = np.eye(3) - 0.5 * w + (w @ w) / 12.0
+    else:
+        half = 0.5 * theta
+        coef = (1.0 - half * np.cos(half) / np.sin(half)) / (theta * theta)
+        v_inv = np.eye(3) - 0.5 * w + coef * (w @ w)
+    return np.r_[v_inv @ pose[:3, 3], rotvec]
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """4x4 pose exp(xi) of a twist xi = (v, w)."""
+    xi = np.asarray(xi, dtype=np.float64)
+    theta = float(np.linalg.norm(xi[3:]))
+    w = skew(xi[3:])
+    if theta < 1e-6:
+        v = np.eye(3) + 0.5 * w + (w @ w) / 6.0
+    else:
+        v = np.eye(3) + (1 - np.cos(theta)) / theta**2 * w + (theta - np.sin(theta)) / theta**3 * (w @ w)
+    return make_pose(Rotation.from_rotvec(xi[3:]).as_matrix(), v @ xi[:3])
+
+
+def nearest_rotation(poses: np.ndarray) -> np.ndarray:
+    """Replace each (…, 4, 4) pose's rotation block by the nearest rotation matrix (SVD), in float64:
+    what Sophus-based libraries (kiss-icp) accept from a float32 or averaged estimate."""
+    poses = np.array(poses, dtype=np.float64)
+    u, _, vt = np.linalg.svd(poses[..., :3, :3])
+    d = np.sign(np.linalg.det(u @ vt))
+    u[..., :, 2] *= d[..., None]
+    poses[..., :3, :3] = u @ vt
+    poses[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    return poses
+
+
+def lidar_to_base(pose_lidar: np.ndarray, base_to_lidar: np.ndarray) -> np.ndarray:
+    """Express a LiDAR-frame pose (odometry or relative motion) for the base frame: E T E^-1."""
+    return base_to_lidar @ pose_lidar @ invert(base_to_lidar)
+
+
+def adjoint(pose: np.ndarray) -> np.ndarray:
+    """6x6 adjoint of a pose for twists ordered (v, w) — ROS covariance order (x, y, z, rx, ry, rz).
+
+    A right perturbation exp(xi) of T in frame a becomes exp(Ad_E xi) after E T E^-1.
+    """
+    r, t = pose[:3, :3], pose[:3, 3]
+    ad = np.zeros((6, 6))
+    ad[:3, :3] = r
+    ad[:3, 3:] = skew(t) @ r
+    ad[3:, 3:] = r
+    return ad
+
+
+def transform_covariance(covariance: np.ndarray, base_to_lidar: np.ndarray) -> np.ndarray:
+    """A LiDAR-frame 6x6 pose covariance expressed for the base frame (Ad C Ad^T, symmetrised)."""
+    ad = adjoint(base_to_lidar)
+    out = ad @ covariance @ ad.T
+    return 0.5 * (out + out.T)
+
+
+def body_twist(relative: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(linear, angular) velocity in the current body frame from a relative pose over ``dt`` seconds.
+
+    Exact for constant body velocity: ``relative = exp(dt * xi)`` with xi = (v, w), so this is the
+    SE(3) logarithm divided by dt (v = V(w)^-1 t with V the SO(3) left Jacobian).
+    """
+    if not dt > 0:
+        raise ValueError(f"dt must be positive, got {dt}")
+    xi = se3_log(relative) / dt
+    return xi[:3], xi[3:]

@@ -31,8 +31,8 @@ from pointdifformer_ros.ros.node import (PARAMETER_NAMES, PARAMETERS, LatestQueu
                                      OdometryNode, _WarnLimiter)
 from pointdifformer_ros.odometry.pipeline import covariance_from_quality  # noqa: E402
 from pointdifformer_ros.registration import Registration  # noqa: E402
-from pointdifformer_ros.ros.conversions import (body_twist, matrix_from_pose_msg,  # noqa: E402
-                                                matrix_from_transform_msg, to_rclpy)
+from pointdifformer_ros.geometry import body_twist  # noqa: E402
+from pointdifformer_ros.ros.conversions import matrix_from_pose_msg, matrix_from_transform_msg, to_rclpy  # noqa: E402
 
 YAML_PATH = ROOT / "config" / "pointdifformer.yaml"
 LAUNCH_PATH = ROOT / "launch" / "odometry.launch.py"

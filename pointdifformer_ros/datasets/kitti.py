@@ -19,19 +19,9 @@ from pointdifformer_ros.datasets.base import Frame
 from pointdifformer_ros.atomic import atomic_write_text
 from pointdifformer_ros.datasets.poses import kitti_poses_text, read_kitti_poses
 from pointdifformer_ros.errors import UserError
+from pointdifformer_ros.geometry import nearest_rotation
 
 _POINT_BYTES = 16  # float32 x, y, z, reflectance
-
-
-def nearest_rotation(poses: np.ndarray) -> np.ndarray:
-    """Replace each (…, 4, 4) pose's rotation block by the nearest rotation matrix (SVD)."""
-    poses = np.array(poses, dtype=np.float64)
-    u, _, vt = np.linalg.svd(poses[..., :3, :3])
-    d = np.sign(np.linalg.det(u @ vt))
-    u[..., :, 2] *= d[..., None]
-    poses[..., :3, :3] = u @ vt
-    poses[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
-    return poses
 
 
 def read_calib_tr(calib_path: str | os.PathLike) -> np.ndarray:

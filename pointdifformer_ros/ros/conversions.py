@@ -19,7 +19,7 @@ from geometry_msgs.msg import Point, Pose, Quaternion, Transform, Twist, Vector3
 from scipy.spatial.transform import Rotation
 
 from pointdifformer_ros.errors import UserError
-from pointdifformer_ros.geometry import invert, make_pose, quaternion_xyzw, rotation_from_quaternion
+from pointdifformer_ros.geometry import make_pose, quaternion_xyzw, rotation_from_quaternion
 
 # ----------------------------------------------------------------------------- frame math
 
@@ -39,53 +39,6 @@ def extrinsic_from_list(values: list[float] | tuple[float, ...], name: str = "ba
     if abs(norm - 1.0) > 0.01:
         raise UserError(f"{name} quaternion (qx qy qz qw) = {v[3:].tolist()} has norm {norm:.4g}; expected 1")
     return make_pose(rotation_from_quaternion(v[3:] / norm), v[:3])
-
-
-def lidar_to_base(pose_lidar: np.ndarray, base_to_lidar: np.ndarray) -> np.ndarray:
-    """Express a LiDAR-frame pose (odometry or relative motion) for the base frame: E T E^-1."""
-    return base_to_lidar @ pose_lidar @ invert(base_to_lidar)
-
-
-def adjoint(pose: np.ndarray) -> np.ndarray:
-    """6x6 adjoint of a pose for twists ordered (v, w) — ROS covariance order (x, y, z, rx, ry, rz).
-
-    A right perturbation exp(xi) of T in frame a becomes exp(Ad_E xi) after E T E^-1.
-    """
-    r, t = pose[:3, :3], pose[:3, 3]
-    skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    ad = np.zeros((6, 6))
-    ad[:3, :3] = r
-    ad[:3, 3:] = skew @ r
-    ad[3:, 3:] = r
-    return ad
-
-
-def transform_covariance(covariance: np.ndarray, base_to_lidar: np.ndarray) -> np.ndarray:
-    """A LiDAR-frame 6x6 pose covariance expressed for the base frame (Ad C Ad^T, symmetrised)."""
-    ad = adjoint(base_to_lidar)
-    out = ad @ covariance @ ad.T
-    return 0.5 * (out + out.T)
-
-
-def body_twist(relative: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(linear, angular) velocity in the current body frame from a relative pose over ``dt`` seconds.
-
-    Exact for constant body velocity: ``relative = exp(dt * xi)`` with xi = (v, w), so this is the
-    SE(3) logarithm divided by dt (v = V(w)^-1 t with V the SO(3) left Jacobian).
-    """
-    if not dt > 0:
-        raise ValueError(f"dt must be positive, got {dt}")
-    rotvec = Rotation.from_matrix(relative[:3, :3]).as_rotvec()
-    theta = float(np.linalg.norm(rotvec))
-    w = np.array([[0.0, -rotvec[2], rotvec[1]], [rotvec[2], 0.0, -rotvec[0]], [-rotvec[1], rotvec[0], 0.0]])
-    if theta < 1e-6:  # series expansion of V^-1 near zero
-        v_inv = np.eye(3) - 0.5 * w + (w @ w) / 12.0
-    else:
-        half = 0.5 * theta
-        coef = (1.0 - half * np.cos(half) / np.sin(half)) / (theta * theta)
-        v_inv = np.eye(3) - 0.5 * w + coef * (w @ w)
-    linear = v_inv @ relative[:3, 3]
-    return linear / dt, rotvec / dt
 
 
 # ----------------------------------------------------------------------------- messages

@@ -56,13 +56,12 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.geometry import invert
+from pointdifformer_ros.geometry import body_twist, invert, lidar_to_base, transform_covariance
 from pointdifformer_ros.odometry.pipeline import (MAX_SAMPLINGS, OdometryPipeline, PipelineConfig, Registrar, StepResult,
                                          covariance_from_quality)
 from pointdifformer_ros.pointcloud2 import read_scan, stamp_to_ns
 from pointdifformer_ros.preprocess import PreprocessConfig
-from pointdifformer_ros.ros.conversions import (body_twist, copy_stamp, extrinsic_from_list, lidar_to_base,
-                                                matrix_from_transform_msg, pose_msg, transform_covariance,
+from pointdifformer_ros.ros.conversions import (copy_stamp, extrinsic_from_list, matrix_from_transform_msg, pose_msg,
                                                 transform_msg, twist_msg)
 
 NODE_NAME = "pointdifformer"
