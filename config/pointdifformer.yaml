@@ -14,6 +14,9 @@ pointdifformer:
     min_points: 100             # scans with fewer valid points are skipped
     seed: 0                     # sampling seed, the same for every scan
     samplings: 1                # K samplings per scan (seeds seed..seed+K-1), registrations averaged; cost x K
+    # Odometry: the model proposes, the map refines (README "Which setting to pick").
+    refinement: map             # map: refined against a local map (cm precision) | none: the model alone (paper)
+    initial_guess: auto         # auto: model + constant velocity, best fit wins | model | velocity (no model pass)
     # Frames (REP-105). odom_frame is base_frame at the first scan.
     odom_frame: odom
     base_frame: base_link
@@ -29,10 +32,10 @@ pointdifformer:
     queue_size: 2               # scans waiting for the model; when full the oldest is dropped
     # Outputs.
     path_length: 1000           # poses kept in ~/path; 0 disables ~/path
-    covariance_mode: quality    # quality (from the model's per-pair score) | constant
+    covariance_mode: estimate   # estimate (refinement: Hessian + residual, accumulated on ~/odometry) | quality | constant
     covariance_constant: 0.01   # diagonal pose variance when covariance_mode is constant
     # Stamps.
-    max_time_gap: 1.0           # s; a larger forward jump resets the chain; 0 disables
+    max_time_gap: 3.0           # s; forward gaps up to this are bridged, a larger jump resets the chain; 0 disables
     reset_on_backwards: true    # a stamp going backwards resets the chain (false: skip that scan)
     diagnostics_period: 5.0     # s between ~/diagnostics messages and log summaries
     use_sim_time: false         # stamp diagnostics with /clock (bag playback with --clock)

@@ -18,6 +18,8 @@ from launch_ros.actions import Node
 PARAMETER_ARGUMENTS = {
     "model_path": ("model_path", "str"),
     "device": ("device", "str"),
+    "refinement": ("refinement", "str"),
+    "initial_guess": ("initial_guess", "str"),
     "odom_frame": ("odom_frame", "str"),
     "base_frame": ("base_frame", "str"),
     "lidar_frame": ("lidar_frame", "str"),

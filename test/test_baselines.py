@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from pointdifformer_ros.evaluation import metrics
-from pointdifformer_ros.evaluation.baselines import IcpConfig, KissIcpOdometry, SmallGicpRegistrar, icp_pipeline_config
+from pointdifformer_ros.evaluation.baselines import IcpConfig, ScanToMapOdometry, SmallGicpRegistrar, icp_pipeline_config
 from pointdifformer_ros.errors import ScanError
 from pointdifformer_ros.geometry import make_pose, relative
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline
@@ -44,7 +44,7 @@ def test_icp_through_the_shared_pipeline():
 
 def test_kiss_icp_loop_tracks_and_deskews_only_with_times():
     frames = make_frames(8)
-    kiss = KissIcpOdometry()
+    kiss = ScanToMapOdometry("kiss-icp")
     rels = np.stack([kiss.step(f.points, f.time) for f in frames])
     assert kiss._deskew is False  # no per-point times -> deskew off
     np.testing.assert_allclose(rels[0], np.eye(4), atol=1e-9)
@@ -53,21 +53,21 @@ def test_kiss_icp_loop_tracks_and_deskews_only_with_times():
     assert err.rte_m.max() < 0.03 and err.rre_deg.max() < 0.1
 
     timed = make_frames(4, with_time=True, distort=True)
-    on, off = KissIcpOdometry(), KissIcpOdometry()
+    on, off = ScanToMapOdometry("kiss-icp"), ScanToMapOdometry("kiss-icp")
     a = [on.step(f.points, f.time) for f in timed]
     b = [off.step(f.points, None) for f in timed]
     assert on._deskew is True and off._deskew is False
     # from the third scan on KISS-ICP has a velocity estimate and deskews: the inputs differ
     assert not np.allclose(a[3], b[3], atol=1e-6)
     with pytest.raises(ScanError):
-        KissIcpOdometry().step(np.full((50, 3), np.nan, dtype=np.float32))
+        ScanToMapOdometry("kiss-icp").step(np.full((50, 3), np.nan, dtype=np.float32))
 
 
 def test_kiss_icp_is_deterministic():
     frames = make_frames(5)
     runs = []
     for _ in range(2):
-        kiss = KissIcpOdometry()
+        kiss = ScanToMapOdometry("kiss-icp")
         runs.append(np.stack([kiss.step(f.points) for f in frames]))
     np.testing.assert_array_equal(runs[0], runs[1])
 

@@ -141,7 +141,7 @@ def test_registrar_in_the_pipeline(exported):
     _, path = exported
     registrar = runtime.load_registrar(path)
     pipe = OdometryPipeline(registrar, PipelineConfig(preprocess=PreprocessConfig(num_points=N, min_points=50,
-                                                                                   voxel_size=0.0)))
+                                                                                   voxel_size=0.0), refinement="none"))
     base = _scan(3, 400)
     results = [pipe.process(0.1 * i, base + np.array([0.3 * i, 0, 0], dtype=np.float32)) for i in range(3)]
     assert results[0].first and not results[1].first

@@ -96,8 +96,10 @@ def ros():
 
 
 def _node(ros, registrar=None, start_worker=False, args=(), **params):
-    """An OdometryNode with a test-double model; ``args`` are command-line ROS arguments."""
+    """An OdometryNode with a test-double model (the model alone, its quality covariance: the scripted
+    registrar's poses are what is published); ``args`` are command-line ROS arguments."""
     ctx = ros.new(["odometry_node", "--ros-args", *args] if args else [])
+    params = {"refinement": "none", "covariance_mode": "quality", **params}
     overrides = [Parameter(k, value=v) for k, v in params.items()]
     return OdometryNode(registrar=registrar or ScriptedRegistrar(), start_worker=start_worker, context=ctx,
                         parameter_overrides=overrides)
@@ -177,7 +179,7 @@ def test_params_file_loads_through_rcl_to_the_defaults(ros):
     ({"odom_frame": "base_link"}, "must differ"),
     ({"base_frame": "/base_link"}, "leading '/'"),
     ({"base_frame": ""}, "base_frame must not be empty"),
-    ({"covariance_mode": "learned"}, "covariance_mode must be one of quality, constant"),
+    ({"covariance_mode": "learned"}, "covariance_mode must be one of estimate, quality, constant"),
     ({"queue_size": 0}, "queue_size must be in [1, 1000]"),
     ({"num_points": 1024.5}, "num_points must be a int"),
     ({"frobnicate": 1}, "unknown parameter(s): frobnicate"),

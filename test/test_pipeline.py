@@ -37,7 +37,8 @@ def _scans():
 
 
 def _config(samplings: int, seed: int = 0) -> PipelineConfig:
-    return PipelineConfig(preprocess=PreprocessConfig(num_points=64, voxel_size=0.0), seed=seed, samplings=samplings)
+    return PipelineConfig(preprocess=PreprocessConfig(num_points=64, voxel_size=0.0), seed=seed, samplings=samplings,
+                          refinement="none")
 
 
 def test_samplings_average_the_single_sampling_registrations():

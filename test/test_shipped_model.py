@@ -14,7 +14,7 @@ import pytest
 from pointdifformer_ros.evaluation import metrics
 from pointdifformer_ros.model.runtime import load_registrar, shipped_model_path
 from pointdifformer_ros.model.diagnostics import reversal_loop_cm, shift_response
-from pointdifformer_ros.odometry.pipeline import OdometryPipeline
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
 # Bars with a margin to what the shipped model measures in these tests (shift response 0.71, loop median
@@ -35,7 +35,7 @@ def frames():
 
 @pytest.fixture(scope="module")
 def run(frames):
-    pipeline = OdometryPipeline(load_registrar())
+    pipeline = OdometryPipeline(load_registrar(), PipelineConfig(refinement="none"))  # the model alone
     est = np.stack([pipeline.process(f.stamp, f.points).pose for f in frames])
     gt = np.stack([f.pose for f in frames])
     return gt, est

@@ -5,8 +5,11 @@
   the pipeline's preprocessing does the range crop and a 0.5 m voxel grid (see
   :func:`icp_pipeline_config`), small_gicp estimates covariances on the result.
 * ``kiss-icp``: KISS-ICP (pip ``kiss-icp``) is scan-to-map with its own preprocessing and motion
-  model, so it runs as its own odometry loop on the raw scans (:class:`KissIcpOdometry`);
+  model, so it runs as its own odometry loop on the raw scans (:class:`ScanToMapOdometry`);
   its per-pair relative poses are what replay evaluates.
+* ``genz-icp``: GenZ-ICP (pip ``genz-icp``), KISS-ICP's degeneracy-aware fork (point-to-plane and
+  point-to-point by planarity), the same loop with its own defaults: the anchor for corridors.
+  Its C++ core picks its own thread count (no setting), so its runtime is not single-threaded.
 
 Both run single-threaded by default: multithreaded reductions are not bit-reproducible, and
 replay promises the same numbers for the same input.
@@ -23,7 +26,7 @@ from pointdifformer_ros.odometry.pipeline import PipelineConfig
 from pointdifformer_ros.registration import Registration
 from pointdifformer_ros.preprocess import PreprocessConfig
 
-BASELINES = ("icp", "kiss-icp")
+BASELINES = ("icp", "kiss-icp", "genz-icp")
 
 
 @dataclass(frozen=True)
@@ -51,7 +54,8 @@ def icp_pipeline_config(config: IcpConfig = IcpConfig(), base: PreprocessConfig 
     base = base or PreprocessConfig()
     pre = PreprocessConfig(min_range=base.min_range, max_range=base.max_range, voxel_size=config.voxel_size,
                            num_points=config.max_points, min_points=base.min_points)
-    return PipelineConfig(preprocess=pre, seed=seed, samplings=1, max_time_gap=0.0, reset_on_backwards=False)
+    return PipelineConfig(preprocess=pre, seed=seed, samplings=1, max_time_gap=0.0, reset_on_backwards=False,
+                          refinement="none")
 
 
 class SmallGicpRegistrar:
@@ -99,13 +103,15 @@ class KissConfig:
     num_threads: int = 1
 
 
-class KissIcpOdometry:
-    """KISS-ICP as its own odometry loop: ``step(points, times)`` returns the current scan's pose
-    in the previous scan's frame (identity for the first scan)."""
+class ScanToMapOdometry:
+    """A scan-to-map odometry package's own loop (KISS-ICP, or its degeneracy-aware fork GenZ-ICP
+    with its own defaults): ``step(points, times)`` returns the current scan's pose in the previous
+    scan's frame (identity for the first scan)."""
 
-    name = "kiss-icp"
-
-    def __init__(self, config: KissConfig = KissConfig()):
+    def __init__(self, name: str = "kiss-icp", config: KissConfig = KissConfig()):
+        if name not in ("kiss-icp", "genz-icp"):
+            raise ValueError(f"unknown scan-to-map odometry {name!r}")
+        self.name = name
         self.config = config
         self._odometry = None
         self._deskew: bool | None = None
@@ -115,6 +121,15 @@ class KissIcpOdometry:
         self._deskew = None
 
     def _start(self, has_times: bool) -> None:
+        self._deskew = has_times if self.config.deskew is None else bool(self.config.deskew)
+        if self.name == "genz-icp":
+            from genz_icp.config import load_config as load_genz
+            from genz_icp.genz_icp import GenZICP
+
+            genz = load_genz(None)
+            genz.data.deskew = self._deskew
+            self._odometry = GenZICP(config=genz)
+            return
         from kiss_icp.config import load_config
         from kiss_icp.kiss_icp import KissICP
 
@@ -122,7 +137,6 @@ class KissIcpOdometry:
         cfg.data.max_range = self.config.max_range
         cfg.data.min_range = self.config.min_range
         cfg.mapping.voxel_size = self.config.max_range / 100.0
-        self._deskew = has_times if self.config.deskew is None else bool(self.config.deskew)
         cfg.data.deskew = self._deskew
         cfg.registration.max_num_threads = self.config.num_threads
         self._odometry = KissICP(config=cfg)
@@ -132,18 +146,20 @@ class KissIcpOdometry:
         points = np.asarray(points, dtype=np.float64)
         finite = np.isfinite(points).all(axis=1)
         if finite.sum() < 10:
-            raise ScanError(f"scan has {int(finite.sum())} finite points; KISS-ICP needs more")
+            raise ScanError(f"scan has {int(finite.sum())} finite points; {self.name} needs more")
         if self._odometry is None:
             self._start(times is not None)
         odo = self._odometry
         stamps = np.zeros(0)
         if self._deskew and times is not None:
             stamps = np.asarray(times, dtype=np.float64)[finite]
-            if np.ptp(stamps) <= 0:  # KISS-ICP divides by the time span
+            if np.ptp(stamps) <= 0:  # the packages divide by the time span
                 stamps = np.zeros(0)
         before = odo.last_pose.copy()
         odo.register_frame(points[finite], stamps)  # the first scan aligns to an empty map: identity
         relative = invert(before) @ odo.last_pose
         if not np.all(np.isfinite(relative)):
-            raise ScanError("KISS-ICP returned a non-finite pose")
+            raise ScanError(f"{self.name} returned a non-finite pose")
         return relative
+
+

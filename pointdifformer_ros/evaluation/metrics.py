@@ -118,6 +118,7 @@ def pair_metrics(errors: PairErrors) -> dict[str, float | None]:
     for key, (deg, metres) in RECALL_THRESHOLDS.items():
         ok = (errors.rre_deg < deg) & (errors.rte_m < metres)
         out[key] = float(np.mean(ok)) if len(errors) else None
+        out[key.replace("rr_", "failures_")] = int(np.sum(~ok))  # pairs off by >= metres or >= deg
     for axis, name in enumerate("xyz"):
         out[f"t{name}_mae_cm"] = _mae(t_cm[:, axis])
     for axis, name in enumerate(("yaw", "pitch", "roll")):  # "zyx" order

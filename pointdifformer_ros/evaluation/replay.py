@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import json
 import math
 import os
@@ -30,12 +31,20 @@ import numpy as np
 from pointdifformer_ros.evaluation import metrics
 from pointdifformer_ros.datasets.base import Frame, SequenceReader
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.odometry.pipeline import MAX_SAMPLINGS, OdometryPipeline, PipelineConfig, Registrar
+from pointdifformer_ros.odometry.pipeline import (INITIAL_GUESSES, MAX_SAMPLINGS, REFINEMENTS, OdometryPipeline,
+                                                  PipelineConfig)
+from pointdifformer_ros.registration import Registrar
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.simulator import demo
-from pointdifformer_ros.evaluation.robustness import PAPER_CROP_BOX, PAPER_NOISE_SIGMAS, Perturbation, frame_rng
+from pointdifformer_ros.evaluation.robustness import (PAPER_CROP_BOX, PAPER_NOISE_SIGMAS, Knocks, Perturbation,
+                                                      frame_rng, kept_frames)
+from pointdifformer_ros.geometry import invert, transform_points
 
 MODEL_METHOD = "pointdifformer"
+MODEL_ONLY_METHOD = "pointdifformer-model"  # the model's own estimate from the same run, unrefined
+BASELINE_CHOICES = ("icp", "kiss-icp", "genz-icp")
+ROBUSTNESS_DROP_FRAMES = 10
+ROBUSTNESS_KNOCKS = "22.5,2.5,0.5"
 # Scans excluded from runtime statistics: the first only encodes; the second is the first
 # registration, which pays one-off costs (lazy initialisation, allocator warm-up).
 WARMUP_SCANS = 2
@@ -53,41 +62,57 @@ class OdometryMethod(Protocol):
 
 
 class PipelineMethod:
-    """A Registrar run through the shared OdometryPipeline."""
+    """A Registrar run through the shared OdometryPipeline. Keeps the model's own estimate of
+    every kept scan (``model_relatives``), the ``pointdifformer-model`` row of the same run."""
 
-    def __init__(self, name: str, registrar: Registrar, config: PipelineConfig, cuda: bool = False):
+    def __init__(self, name: str, registrar: Registrar | None, config: PipelineConfig, cuda: bool = False):
         self.name = name
         self.cuda = cuda
         self.pipeline = OdometryPipeline(registrar, config)
+        self.model_relatives: list[np.ndarray | None] = []
+        self.model_ms: list[float] = []
 
     def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
-        result = self.pipeline.process(stamp, points)
-        if result.event is not None:  # replay disables resets; a reset would break the chain
+        result = self.pipeline.process(stamp, points, times)
+        if result.first and result.event is not None:  # replay disables resets; a reset would break the chain
             raise ScanError(f"odometry reset: {result.event}")
+        self.model_relatives.append(np.eye(4) if result.first else result.model_relative)
+        self.model_ms.append(sum(result.timings_ms.get(k, 0.0) for k in ("preprocess", "encode", "register")))
         return np.eye(4) if result.first else result.relative
 
+    def model_run(self, run: "MethodRun") -> "MethodRun":
+        """The model's own estimates on the frames ``run`` kept (the pipeline's where it gave none)."""
+        poses = [run.poses[0]]
+        for k in range(1, len(run.poses)):
+            rel = self.model_relatives[k]
+            poses.append(poses[-1] @ (rel if rel is not None else invert(run.poses[k - 1]) @ run.poses[k]))
+        return MethodRun(MODEL_ONLY_METHOD, list(run.indices), list(run.stamps), poses, list(self.model_ms),
+                         list(run.skipped), run.peak_mem_mb, run.gpu_peak_mem_mb)
 
-class KissMethod:
-    """KISS-ICP's own loop (scan-to-map, own preprocessing)."""
+
+class ScanToMapMethod:
+    """KISS-ICP's or GenZ-ICP's own loop (scan-to-map, own preprocessing)."""
 
     cuda = False
 
-    def __init__(self) -> None:
-        from pointdifformer_ros.evaluation.baselines import KissIcpOdometry
+    def __init__(self, name: str) -> None:
+        from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
 
-        self.name = "kiss-icp"
-        self.odometry = KissIcpOdometry()
+        self.name = name
+        self.odometry = ScanToMapOdometry(name)
 
     def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         return self.odometry.step(points, times)
 
 
 def replay_pipeline_config(preprocess: PreprocessConfig | None = None, seed: int = 0,
-                           samplings: int = PipelineConfig.samplings) -> PipelineConfig:
+                           samplings: int = PipelineConfig.samplings, refinement: str = PipelineConfig.refinement,
+                           initial_guess: str = PipelineConfig.initial_guess) -> PipelineConfig:
     """Offline replay never resets the chain: scans come in order, a gap is not a reason to lose
     track (a skipped scan simply makes the next pair span two frames)."""
     return PipelineConfig(preprocess=preprocess or PreprocessConfig(), seed=seed, samplings=samplings,
-                          max_time_gap=0.0, reset_on_backwards=False)
+                          max_time_gap=0.0, reset_on_backwards=False, refinement=refinement,
+                          initial_guess=initial_guess)
 
 
 @dataclass
@@ -110,20 +135,30 @@ def run_method(method: OdometryMethod, frames: Iterable[Frame], total: int | Non
     """Run one method over frames. Returns its run and the ground-truth pose of every frame.
 
     Frame i is perturbed with ``frame_rng(seed, first_index + i)``, so every method (and a run
-    with ``--start``) sees the same perturbed scan. Perturbation time is not counted.
+    with ``--start``) sees the same perturbed scan; knocks and dropped frames are seeded the same
+    way. Perturbation time is not counted.
     """
     from tqdm import tqdm
 
     run = MethodRun(method.name)
     gt: list[np.ndarray] = []
-    bar = tqdm(frames, total=total, desc=f"{method.name:>14}", unit="scan", disable=not progress,
+    kept = None if total is None or perturbation.drop_frames <= 1 else set(
+        kept_frames(total, perturbation.drop_frames, seed).tolist())
+    bar = tqdm(frames, total=total, desc=f"{method.name:>20}", unit="scan", disable=not progress,
                dynamic_ncols=True, leave=True, file=sys.stderr)
     with metrics.PeakMemory(cuda=method.cuda) as memory:
         for i, frame in enumerate(bar):
             if frame.pose is None:
                 raise UserError(f"frame {first_index + i} (stamp {frame.stamp:.9f}) has no ground-truth pose")
-            gt.append(np.asarray(frame.pose, dtype=np.float64))
+            pose = np.asarray(frame.pose, dtype=np.float64)
             points, times = frame.points, frame.time
+            knock = perturbation.knocks.transform(seed, first_index + i) if perturbation.knocks else None
+            if knock is not None:  # the scan seen from the knocked frame; its ground truth follows
+                pose = pose @ knock
+                points = transform_points(invert(knock), np.asarray(points))
+            gt.append(pose)
+            if kept is not None and i not in kept:
+                continue
             if perturbation.active:
                 points, keep = perturbation.apply(points, frame_rng(seed, first_index + i))
                 times = None if times is None else times[keep]
@@ -196,6 +231,29 @@ def _non_negative(text: str) -> float:
     return value
 
 
+def _max_gap(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer number of frames, got {text!r}") from None
+    if not 0 <= value <= 1000:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1000], got {value}")
+    return value
+
+
+def _knocks(text: str) -> Knocks:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected YAW_DEG,SHIFT_M[,PROB], got {text!r}") from None
+    if len(values) not in (2, 3) or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected YAW_DEG,SHIFT_M[,PROB] (finite numbers), got {text!r}")
+    yaw, shift, prob = (*values, 1.0)[:3]
+    if not (0 <= yaw <= 180 and 0 <= shift <= 1000 and 0 < prob <= 1):
+        raise argparse.ArgumentTypeError(f"need 0 <= YAW_DEG <= 180, 0 <= SHIFT_M <= 1000, 0 < PROB <= 1, got {text!r}")
+    return Knocks(yaw, shift, prob)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = (
         "Run PointDifformer odometry (and baselines) on a bag, a KITTI or Boreas folder or a simulated "
@@ -213,8 +271,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     met.add_argument("--model", help="model artifact (.pt2); default: the shipped model")
     met.add_argument("--no-model", action="store_true", help="run only the --baseline methods")
     met.add_argument("--device", default="cpu", help="torch device for the model: cpu (default), cuda or auto")
-    met.add_argument("--baseline", action="append", choices=("icp", "kiss-icp"), default=None,
+    met.add_argument("--baseline", action="append", choices=BASELINE_CHOICES, default=None,
                      help="also run this baseline on the same scans (repeatable)")
+    met.add_argument("--refinement", choices=REFINEMENTS, default=PipelineConfig.refinement,
+                     help="map: the model's estimate refined against a local map (default; adds the "
+                          f"{MODEL_ONLY_METHOD} row, the model's own estimate); none: the model alone")
+    met.add_argument("--initial-guess", choices=INITIAL_GUESSES, default=PipelineConfig.initial_guess,
+                     help="initial guesses of the refinement: auto (model and constant velocity, best fit "
+                          "wins; default), model or velocity (no model pass)")
     per = parser.add_argument_group("robustness (the paper's perturbations, applied to every method)")
     per.add_argument("--noise-sigma", type=_non_negative, default=0.0, metavar="S",
                      help="Gaussian noise N(0, S) in metres on every coordinate")
@@ -225,9 +289,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="remove the points in this x/y box instead (metres, LiDAR frame)")
     per.add_argument("--drop-rate", type=_probability, default=0.0, metavar="P",
                      help="drop each point with probability P")
+    per.add_argument("--drop-frames", type=_max_gap, default=0, metavar="MAXGAP",
+                     help="keep frames with random gaps of 1..MAXGAP frames (seeded; true stamps kept)")
+    per.add_argument("--knocks", type=_knocks, metavar="YAW_DEG,SHIFT_M[,PROB]",
+                     help="with probability PROB (default 1) re-express a scan in a frame turned by a uniform "
+                          "+-YAW_DEG and shifted by a uniform +-SHIFT_M in x and y (ground truth corrected)")
     per.add_argument("--robustness", action="store_true",
                      help=f"the paper's noise table: every method at sigma = "
-                          f"{', '.join(str(s) for s in PAPER_NOISE_SIGMAS)} m (writes robustness.json)")
+                          f"{', '.join(str(s) for s in PAPER_NOISE_SIGMAS)} m, then with --drop-frames "
+                          f"{ROBUSTNESS_DROP_FRAMES} and with --knocks {ROBUSTNESS_KNOCKS} (writes robustness.json)")
     out = parser.add_argument_group("output")
     out.add_argument("--out", help="output directory (trajectories, metrics.json, plots)")
     out.add_argument("--overwrite", action="store_true", help="replace an existing --out directory")
@@ -293,10 +363,11 @@ def model_preprocess(registrar: object) -> PreprocessConfig:
     return PreprocessConfig(**kwargs)
 
 
-def _load_model(args: argparse.Namespace) -> tuple[Registrar, PreprocessConfig, dict[str, object]]:
+def _load_model(args: argparse.Namespace, cpu_threads: int | None = None
+                ) -> tuple[Registrar, PreprocessConfig, dict[str, object]]:
     from pointdifformer_ros.model.runtime import load_registrar
 
-    registrar = load_registrar(args.model, args.device)
+    registrar = load_registrar(args.model, args.device, cpu_threads=cpu_threads)
     preprocess = model_preprocess(registrar)
     info: dict[str, object] = {"path": str(getattr(registrar, "path", args.model or "shipped")),
                                "device": getattr(registrar, "device", args.device),
@@ -337,57 +408,101 @@ def _check_out(args: argparse.Namespace) -> Path | None:
     return out
 
 
-def _run_all(names: list[str], make: Callable[[str], OdometryMethod], factory: Callable[[], SequenceReader],
-             perturbation: Perturbation, args: argparse.Namespace) -> tuple[dict[str, MethodRun], list[np.ndarray]]:
+def _run_all(names: list[str], make: Callable[[str], OdometryMethod], reader: SequenceReader,
+             perturbation: Perturbation, args: argparse.Namespace) -> tuple[dict[str, MethodRun], list[np.ndarray],
+                                                                              dict[str, object]]:
+    """Every method over the one reader (read again per method, decoded once each time). Returns the
+    runs (with the model's own row after the pipeline's), ground truth and the pipeline's statistics."""
     runs: dict[str, MethodRun] = {}
     gt: list[np.ndarray] = []
+    stats: dict[str, object] = {}
     for name in names:
-        reader = factory()
-        run, gt = run_method(make(name), reader, len(reader), perturbation, args.seed, args.start,
-                             not args.no_progress)
+        method = make(name)
+        run, gt = run_method(method, reader, len(reader), perturbation, args.seed, args.start, not args.no_progress)
         runs[name] = run
-    return runs, gt
+        if isinstance(method, PipelineMethod) and name == MODEL_METHOD:
+            method.pipeline.close()
+            stats = dataclasses.asdict(method.pipeline.stats)
+            if method.pipeline.config.refinement == "map" and method.pipeline.config.uses_model and run.poses:
+                runs[MODEL_ONLY_METHOD] = method.model_run(run)
+    ordered = {n: runs[n] for n in [MODEL_METHOD, MODEL_ONLY_METHOD, *names] if n in runs}
+    return ordered, gt, stats
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.robustness and args.noise_sigma > 0:
-        raise UserError("--robustness sweeps the noise levels itself; drop --noise-sigma")
+    if args.robustness and (args.noise_sigma > 0 or args.drop_frames > 1 or args.knocks):
+        raise UserError("--robustness sweeps noise, dropped frames and knocks itself; drop --noise-sigma, "
+                        "--drop-frames and --knocks")
     out = _check_out(args)
     names = _method_names(args)
     if not 1 <= args.samplings <= MAX_SAMPLINGS:
         raise UserError(f"--samplings must be in [1, {MAX_SAMPLINGS}], got {args.samplings}")
+    config = replay_pipeline_config(None, args.seed, args.samplings, args.refinement, args.initial_guess)
+    _require_method_libraries(names, config)
     registrar, model_pre, model_info = (None, None, None)
-    if MODEL_METHOD in names:  # before the input: a missing model fails before a demo simulation
-        registrar, model_pre, model_info = _load_model(args)
-        model_info["samplings"] = args.samplings
+    if MODEL_METHOD in names and config.uses_model:  # before the input: a missing model fails before a demo simulation
+        registrar, model_pre, model_info = _load_model(args, cpu_threads=1 if config.refinement == "map" else None)
+        model_info.update(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess)
     factory, input_info = _open_input(args)
+    reader = factory()
     cuda = str(getattr(registrar, "device", args.device)).startswith("cuda")
 
     def make(name: str) -> OdometryMethod:
         if name == MODEL_METHOD:
-            return PipelineMethod(name, registrar, replay_pipeline_config(model_pre, args.seed, args.samplings),
+            return PipelineMethod(name, registrar, dataclasses.replace(config, preprocess=model_pre or config.preprocess),
                                   cuda=cuda)
         if name == "icp":
             from pointdifformer_ros.evaluation.baselines import SmallGicpRegistrar, icp_pipeline_config
 
             return PipelineMethod(name, SmallGicpRegistrar(), icp_pipeline_config(base=model_pre, seed=args.seed))
-        return KissMethod()
+        return ScanToMapMethod(name)
 
     crop = args.crop_box or (PAPER_CROP_BOX if args.crop_region else None)
-    base = Perturbation(noise_sigma=args.noise_sigma, crop_box=crop, drop_rate=args.drop_rate)
+    base = Perturbation(noise_sigma=args.noise_sigma, crop_box=crop, drop_rate=args.drop_rate, knocks=args.knocks,
+                        drop_frames=args.drop_frames)
     header = {"input": {**input_info, "perturbation": base.describe(), "seed": args.seed}, "model": model_info}
 
     if args.robustness:
-        return _run_robustness(names, make, factory, base, header, out, args)
+        return _run_robustness(names, make, reader, base, header, out, args)
 
-    runs, gt = _run_all(names, make, factory, base, args)
+    runs, gt, stats = _run_all(names, make, reader, base, args)
     results = {name: evaluate_run(r, gt) for name, r in runs.items()}
+    if stats:
+        results[MODEL_METHOD]["pipeline"] = stats
     doc = {"methods": results, **header}
     print(format_table(results, title=_title(input_info, base)))
+    if stats:
+        print(format_pipeline_stats(stats))
     if out is not None:
         _write_outputs(out, doc, runs, gt, input_info)
         print(f"wrote {out}/ (metrics.json, trajectories, plots)")
     return 0
+
+
+def _require_method_libraries(names: list[str], config: PipelineConfig) -> None:
+    """A missing optional library fails before any scan is read, with its install hint."""
+    needs = {"icp": ["small_gicp"], "kiss-icp": ["kiss_icp"], "genz-icp": ["genz_icp"]}
+    wanted = [lib for n in names for lib in needs.get(n, [])]
+    if MODEL_METHOD in names and config.refinement == "map":
+        from pointdifformer_ros.odometry.refinement import require_libraries
+
+        require_libraries()
+    for lib in dict.fromkeys(wanted):
+        try:
+            importlib.import_module(lib)
+        except ImportError:
+            pkg = lib.replace("_", "-")
+            raise UserError(f"--baseline {pkg if pkg != 'small-gicp' else 'icp'} needs the {pkg} package: "
+                            f"pip install {pkg}") from None
+
+
+def format_pipeline_stats(stats: dict[str, object]) -> str:
+    """One line: which initial guess won how often, map restarts, recoveries, degenerate scans."""
+    cands = ", ".join(f"{k} {v}" for k, v in stats["candidates"].items() if k != "first")  # type: ignore[union-attr]
+    rec = int(stats["recoveries"])  # type: ignore[arg-type]
+    rec_ms = float(stats["recovery_ms"]) / rec if rec else 0.0  # type: ignore[arg-type]
+    return (f"{MODEL_METHOD}: winning initial guess: {cands or '-'}; map restarts {stats['map_restarts']}; "
+            f"recoveries {rec} ({rec_ms:.0f} ms each); degenerate scans {stats['degenerate']}")
 
 
 def _title(info: dict[str, object], perturbation: Perturbation) -> str:
@@ -397,14 +512,16 @@ def _title(info: dict[str, object], perturbation: Perturbation) -> str:
     return f"{info['name']} ({info['kind']}, {span}{', ' + extra if extra else ''})"
 
 
-def _run_robustness(names: list[str], make: Callable[[str], OdometryMethod], factory: Callable[[], SequenceReader],
+def _run_robustness(names: list[str], make: Callable[[str], OdometryMethod], reader: SequenceReader,
                     base: Perturbation, header: dict[str, object], out: Path | None,
                     args: argparse.Namespace) -> int:
     levels = []
-    for sigma in PAPER_NOISE_SIGMAS:
-        perturbation = Perturbation(noise_sigma=sigma, crop_box=base.crop_box, drop_rate=base.drop_rate)
-        runs, gt = _run_all(names, make, factory, perturbation, args)
-        levels.append({"noise_sigma": sigma, "methods": {n: evaluate_run(r, gt) for n, r in runs.items()}})
+    sweeps = [({"noise_sigma": sigma}, dataclasses.replace(base, noise_sigma=sigma)) for sigma in PAPER_NOISE_SIGMAS]
+    sweeps.append(({"drop_frames": ROBUSTNESS_DROP_FRAMES}, dataclasses.replace(base, drop_frames=ROBUSTNESS_DROP_FRAMES)))
+    sweeps.append(({"knocks": ROBUSTNESS_KNOCKS}, dataclasses.replace(base, knocks=_knocks(ROBUSTNESS_KNOCKS))))
+    for label, perturbation in sweeps:
+        runs, gt, _ = _run_all(names, make, reader, perturbation, args)
+        levels.append({**label, "methods": {n: evaluate_run(r, gt) for n, r in runs.items()}})
     print(format_robustness_table(levels))
     if out is not None:
         doc = {"levels": levels, **header}
@@ -458,12 +575,15 @@ def format_table(results: dict[str, dict[str, object]], title: str = "") -> str:
 
 def format_robustness_table(levels: list[dict[str, object]]) -> str:
     """The paper's noise table: per sigma and method, translation / rotation MAE and RMSE and RR."""
-    header = ["sigma (m)", "method", "t MAE cm", "t RMSE cm", "r MAE deg", "r RMSE deg", "RR 5/2 %"]
+    header = ["perturbation", "method", "t MAE cm", "t RMSE cm", "r MAE deg", "r RMSE deg", "RR 5/2 %",
+              "fail 2m/5", "fail .3m/1"]
     rows = []
     for level in levels:
+        label = ", ".join(f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}" for k, v in level.items() if k != "methods")
         for name, m in level["methods"].items():  # type: ignore[union-attr]
-            rows.append([f"{level['noise_sigma']:g}", name, _fmt(m["rte_mae_cm"]), _fmt(m["rte_rmse_cm"]),
-                         _fmt(m["rre_mae_deg"], 3), _fmt(m["rre_rmse_deg"], 3), _fmt(m["rr_5deg_2m"], 1, 100)])
+            rows.append([label, name, _fmt(m["rte_mae_cm"]), _fmt(m["rte_rmse_cm"]),
+                         _fmt(m["rre_mae_deg"], 3), _fmt(m["rre_rmse_deg"], 3), _fmt(m["rr_5deg_2m"], 1, 100),
+                         str(m["failures_5deg_2m"]), str(m["failures_1deg_0p3m"])])
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
     fmt = lambda cells: "  ".join(c.rjust(w) for c, w in zip(cells, widths))
     return "\n".join([fmt(header), fmt(["-" * w for w in widths])] + [fmt(r) for r in rows])

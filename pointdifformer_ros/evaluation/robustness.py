@@ -50,19 +50,24 @@ def dropout_mask(count: int, rate: float, rng: np.random.Generator) -> np.ndarra
 
 @dataclass(frozen=True)
 class Perturbation:
-    """A combination of the paper's perturbations, applied as crop -> dropout -> noise."""
+    """The paper's point perturbations (crop -> dropout -> noise) and the sequence ones (knocks,
+    dropped frames), the same for every method."""
 
     noise_sigma: float = 0.0
     crop_box: tuple[float, float, float, float] | None = None
     drop_rate: float = 0.0
+    knocks: "Knocks | None" = None  # abrupt motion of whole scans (see Knocks)
+    drop_frames: int = 0  # keep frames with random gaps of 1..drop_frames (0 or 1: every frame)
 
     @property
     def active(self) -> bool:
+        """Whether the points of a scan are perturbed (knocks and dropped frames act on scans)."""
         return self.noise_sigma > 0 or self.crop_box is not None or self.drop_rate > 0
 
     def describe(self) -> dict[str, object]:
         return {"noise_sigma": self.noise_sigma, "crop_box": list(self.crop_box) if self.crop_box else None,
-                "drop_rate": self.drop_rate}
+                "drop_rate": self.drop_rate, "knocks": self.knocks.describe() if self.knocks else None,
+                "drop_frames": self.drop_frames}
 
     def apply(self, points: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Perturbed points and the keep-mask into the input rows (for per-point fields)."""
@@ -79,3 +84,38 @@ def frame_rng(seed: int, frame_index: int) -> np.random.Generator:
     """The generator for one frame: the same (seed, frame) gives the same perturbation to every
     method, independent of which frames were read before."""
     return np.random.default_rng([int(seed), int(frame_index)])
+
+
+@dataclass(frozen=True)
+class Knocks:
+    """Abrupt motion: with probability ``prob`` a scan is re-expressed in a frame turned by a
+    uniform +-``yaw_deg`` and shifted by a uniform +-``shift_m`` in x and y (ground truth corrected)."""
+
+    yaw_deg: float
+    shift_m: float
+    prob: float = 1.0
+
+    def transform(self, seed: int, frame_index: int) -> np.ndarray | None:
+        """The knock of one frame (pose of the knocked frame in the LiDAR frame), or None."""
+        rng = np.random.default_rng([int(seed), int(frame_index), 1])  # a stream apart from frame_rng's
+        hit, yaw, dx, dy = rng.random(), rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-1, 1)
+        if hit >= self.prob:
+            return None
+        c, s = np.cos(np.radians(yaw * self.yaw_deg)), np.sin(np.radians(yaw * self.yaw_deg))
+        knock = np.eye(4)
+        knock[:2, :2] = [[c, -s], [s, c]]
+        knock[:2, 3] = (dx * self.shift_m, dy * self.shift_m)
+        return knock
+
+    def describe(self) -> list[float]:
+        return [self.yaw_deg, self.shift_m, self.prob]
+
+
+def kept_frames(count: int, max_gap: int, seed: int) -> np.ndarray:
+    """Dropped frames: indices of the kept frames, starting at 0, with gaps uniform in 1..max_gap."""
+    if max_gap <= 1:
+        return np.arange(count)
+    rng = np.random.default_rng([int(seed), 2])
+    gaps = rng.integers(1, max_gap + 1, size=count)
+    kept = np.cumsum(np.r_[0, gaps])
+    return kept[kept < count]

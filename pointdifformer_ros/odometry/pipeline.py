@@ -1,6 +1,9 @@
 """The scan -> pose pipeline shared by the ROS node and the replay tool.
 
-preprocess -> encode (once per scan, cached) -> register against the previous scan -> accumulate.
+The model proposes, the map refines. Per scan: the model samples, encodes (once per scan, cached)
+and registers against the previous scan; its estimate and a time-aware constant-velocity prediction
+are initial guesses for the scan-to-map refinement (:mod:`.refinement`), the best fit wins, and
+the pose and its covariance accumulate. ``refinement: none`` is the paper's model alone.
 Nothing here imports ROS, so offline replay and the live node run the exact same code.
 
 With ``samplings`` K > 1 each scan is sampled K times (seeds seed .. seed + K - 1) and the K pairwise
@@ -10,16 +13,23 @@ random sampling happened to keep, and that part averages out (K times the model'
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.geometry import make_pose
+from pointdifformer_ros.geometry import adjoint, make_pose
+from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, RefinementConfig, agree
 from pointdifformer_ros.preprocess import PreprocessConfig, preprocess_samplings
 from pointdifformer_ros.registration import Registrar, Registration
 
 
 MAX_SAMPLINGS = 16
+REFINEMENTS = ("map", "none")
+INITIAL_GUESSES = ("auto", "model", "velocity")
+DEFAULT_RECOVERY_YAWS = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 180.0)
 
 
 @dataclass
@@ -27,12 +37,29 @@ class PipelineConfig:
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     seed: int = 0  # sampling seed, the same for every scan: same scan, same samples
     samplings: int = 1  # independent samplings per scan whose registrations are averaged
-    max_time_gap: float = 1.0  # seconds; a larger forward jump resets the chain (<= 0 disables)
+    max_time_gap: float = 3.0  # seconds; a forward gap up to this is bridged, a larger one resets (<= 0: never)
     reset_on_backwards: bool = True  # a stamp going backwards resets the chain (else the scan is skipped)
+    refinement: str = "map"  # map: the model's proposal refined against a local map; none: the model alone
+    initial_guess: str = "auto"  # auto: model and constant velocity, best fit wins; or only one of them
+    refine: RefinementConfig = field(default_factory=RefinementConfig)
+    recovery_yaws_deg: tuple[float, ...] = DEFAULT_RECOVERY_YAWS  # tried when no primary candidate fits
+    degenerate_std_m: float = 0.1  # a translation standard deviation above this flags degenerate geometry
 
     def __post_init__(self) -> None:
         if not 1 <= self.samplings <= MAX_SAMPLINGS:
             raise UserError(f"samplings must be in [1, {MAX_SAMPLINGS}], got {self.samplings}")
+        if self.refinement not in REFINEMENTS:
+            raise UserError(f"refinement must be one of {', '.join(REFINEMENTS)}, got {self.refinement!r}")
+        if self.initial_guess not in INITIAL_GUESSES:
+            raise UserError(f"initial_guess must be one of {', '.join(INITIAL_GUESSES)}, got {self.initial_guess!r}")
+        if self.refinement == "none" and self.initial_guess == "velocity":
+            raise UserError("initial_guess velocity needs refinement map (without it there is no estimate)")
+        if not all(np.isfinite(self.recovery_yaws_deg)) or any(abs(y) > 180 for y in self.recovery_yaws_deg):
+            raise UserError(f"recovery yaws must be finite degrees in [-180, 180], got {list(self.recovery_yaws_deg)}")
+
+    @property
+    def uses_model(self) -> bool:
+        return self.refinement == "none" or self.initial_guess != "velocity"
 
 
 @dataclass
@@ -40,59 +67,222 @@ class StepResult:
     stamp: float
     relative: np.ndarray  # (4, 4) current scan in previous scan's frame (identity on the first scan)
     pose: np.ndarray  # (4, 4) current scan in the odometry frame (first scan of the chain)
-    quality: float
+    quality: float  # in [0, 1]: the fit score with refinement, the model's quality without
     first: bool  # first scan of a chain (after start or a reset)
-    event: str | None = None  # why the chain was reset, if it was
+    event: str | None = None  # why the chain was reset or the map rebuilt, if it was
     timings_ms: dict[str, float] = field(default_factory=dict)
+    dt: float | None = None  # seconds since the previous accepted scan (None on a chain's first)
+    covariance: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))  # of relative, previous frame
+    pose_covariance: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))  # of pose, odometry frame
+    candidate: str = "first"  # which initial guess won: model, velocity, model+velocity, recovery, fallback
+    model_relative: np.ndarray | None = None  # the model's own estimate of relative (None if not run)
+    degenerate: bool = False  # the geometry leaves a translation direction poorly constrained
+
+
+@dataclass
+class PipelineStats:
+    """Counters since construction (diagnostics, replay's metrics.json)."""
+
+    candidates: dict[str, int] = field(default_factory=dict)
+    resets: int = 0  # chain resets (time jumps, stamps going backwards)
+    map_restarts: int = 0  # no candidate fitted: map rebuilt from the scan
+    recoveries: int = 0  # yaw-hypothesis recovery runs
+    recovery_ms: float = 0.0
+    degenerate: int = 0
 
 
 class OdometryPipeline:
-    """Stateful odometry over a stream of scans. Each scan is encoded exactly once."""
+    """Stateful odometry over a stream of scans. Each scan is encoded exactly once.
 
-    def __init__(self, registrar: Registrar, config: PipelineConfig | None = None):
-        self.registrar = registrar
+    With ``refinement: map`` the model's registration and a constant-velocity prediction are
+    initial guesses for :class:`~pointdifformer_ros.odometry.refinement.MapRefiner`; the model
+    runs on a worker thread while the velocity guess is refined (the C++ parts release the GIL).
+    Nothing changes unless the scan is accepted: a scan that raises ScanError leaves the chain as it was.
+    """
+
+    def __init__(self, registrar: Registrar | None, config: PipelineConfig | None = None):
         self.config = config or PipelineConfig()
+        if registrar is None and self.config.uses_model:
+            raise UserError("this pipeline configuration needs a model (initial_guess velocity runs without one)")
+        self.registrar = registrar
+        self.refiner = MapRefiner(self.config.refine) if self.config.refinement == "map" else None
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="pointdifformer-model") if self.refiner else None
+        self.stats = PipelineStats()
         self.reset()
 
     def reset(self) -> None:
-        """Forget the previous scan and restart the pose at identity."""
+        """Forget the previous scan and the map; restart the pose at identity."""
         self._previous: list[object] | None = None
         self._previous_stamp: float | None = None
         self._pose = np.eye(4)
+        self._pose_covariance = np.zeros((6, 6))
+        if self.refiner is not None:
+            self.refiner.reset()
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
 
     @property
     def pose(self) -> np.ndarray:
         return self._pose.copy()
 
-    def process(self, stamp: float, points: np.ndarray) -> StepResult:
-        """Run one scan. Raises ScanError (chain untouched) when the scan cannot be used."""
+    def process(self, stamp: float, points: np.ndarray, times: np.ndarray | None = None) -> StepResult:
+        """Run one scan (times: per-point seconds, any offset, for deskew). Raises ScanError (chain
+        untouched) when the scan cannot be used."""
         event = self._check_stamp(stamp)
+        first = event is not None or self._previous_stamp is None
+        dt = None if first else stamp - self._previous_stamp  # type: ignore[operator]
+        timings: dict[str, float] = {}
+        if self.refiner is None:
+            encoded, model_rel, quality = self._model_step(points, None if first else self._previous, timings)
+            if first:
+                return self._commit(stamp, event, encoded, np.eye(4), 1.0, np.zeros((6, 6)), "first", None,
+                                    dt, timings)
+            if model_rel is None:
+                raise ScanError("registration invalid (degenerate correspondences); scan skipped, chain kept")
+            cov = covariance_from_quality(quality)
+            return self._commit(stamp, event, encoded, model_rel, quality, cov, "model", model_rel, dt, timings)
+        return self._refined_step(stamp, points, times, event, first, dt, timings)
+
+    # ---------------------------------------------------------------- model
+
+    def _model_step(self, points: np.ndarray, previous: list[object] | None,
+                    timings: dict[str, float]) -> tuple[list[object], np.ndarray | None, float]:
+        """Sample, encode and (with a previous scan) register: (encodings, relative or None, quality)."""
+        assert self.registrar is not None
         t0 = time.perf_counter()
         seeds = range(self.config.seed, self.config.seed + self.config.samplings)
         sampled = preprocess_samplings(points, self.config.preprocess, seeds)
         t1 = time.perf_counter()
         encoded = [self.registrar.encode(s) for s in sampled]
         t2 = time.perf_counter()
-        timings = {"preprocess": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3}
-        if self._previous is None:
-            self._accept(stamp, encoded)
-            return StepResult(stamp, np.eye(4), self.pose, 1.0, True, event, timings)
-        regs = [self.registrar.register(p, c) for p, c in zip(self._previous, encoded)]
+        timings.update(preprocess=(t1 - t0) * 1e3, encode=(t2 - t1) * 1e3)
+        if previous is None:
+            return encoded, None, 0.0
+        regs = [self.registrar.register(p, c) for p, c in zip(previous, encoded)]
         timings["register"] = (time.perf_counter() - t2) * 1e3
         good = [r for r in regs if r.valid and np.isfinite(r.rotation).all() and np.isfinite(r.translation).all()]
         if not good:
-            raise ScanError("registration invalid (degenerate correspondences); scan skipped, chain kept")
-        relative = average_registrations(good)
+            return encoded, None, 0.0
         quality = sum(float(r.quality) for r in good) / len(regs)  # an invalid sampling counts as quality 0
-        self._pose = self._pose @ relative
-        self._accept(stamp, encoded)
-        return StepResult(stamp, relative, self.pose, quality, False, None, timings)
+        return encoded, average_registrations(good), quality
 
-    def _accept(self, stamp: float, encoded: list[object]) -> None:
+    def _model_yaw_hypotheses(self, points: np.ndarray) -> list[tuple[str, np.ndarray]]:
+        """Recovery: the model on the current scan turned by each yaw hypothesis."""
+        assert self.registrar is not None and self._previous is not None
+        sampled = preprocess_samplings(points, self.config.preprocess, [self.config.seed])[0]
+        out = []
+        for yaw in self.config.recovery_yaws_deg:
+            turn = make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))
+            turned = (sampled @ turn[:3, :3].T).astype(np.float32)
+            reg = self.registrar.register(self._previous[0], self.registrar.encode(turned))
+            if reg.valid and np.isfinite(reg.rotation).all() and np.isfinite(reg.translation).all():
+                out.append((f"recovery:{yaw:g}", make_pose(reg.rotation, reg.translation) @ turn))
+        return out
+
+    # ---------------------------------------------------------------- refinement
+
+    def _refined_step(self, stamp: float, points: np.ndarray, times: np.ndarray | None, event: str | None,
+                      first: bool, dt: float | None, timings: dict[str, float]) -> StepResult:
+        refiner, cfg = self.refiner, self.config
+        assert refiner is not None and self._executor is not None
+        model = None
+        model_timings: dict[str, float] = {}
+        if cfg.uses_model:
+            model = self._executor.submit(self._model_step, points, None if first else self._previous, model_timings)
+        try:
+            t0 = time.perf_counter()
+            scan = refiner.prepare(points, times, np.zeros(6) if first else refiner.velocity)
+            timings["prepare"] = (time.perf_counter() - t0) * 1e3
+            alignments: list[Alignment] = []
+            prediction = np.eye(4) if first else refiner.predict(float(dt))  # type: ignore[arg-type]
+            speculative: Alignment | None = None
+            if not first and cfg.initial_guess != "model":
+                alignments.append(refiner.coarse(scan, prediction, "velocity"))
+                speculative = refiner.fine(scan, alignments[0])  # while the model still runs
+            encoded, model_rel = None, None
+            if model is not None:
+                try:
+                    encoded, model_rel, _ = model.result()
+                except ScanError:
+                    if cfg.initial_guess == "model":
+                        raise  # auto goes on with the velocity guess alone
+        except BaseException:
+            if model is not None:
+                model.cancel()
+                try:
+                    model.result()
+                except Exception:
+                    pass
+            raise
+        timings.update(model_timings)
+        if first:
+            self.reset()
+            refiner.accept(scan, np.eye(4), None, np.eye(4))
+            return self._commit(stamp, event, encoded, np.eye(4), 1.0, np.zeros((6, 6)), "first", None, dt, timings)
+        c = cfg.refine
+        if model_rel is not None:
+            if alignments and agree(model_rel, alignments[0].relative, 2 * c.agreement_m, 3 * c.agreement_deg):
+                alignments[0].candidate = "model+velocity"  # the same basin: one GICP run serves both
+            else:
+                alignments.append(refiner.coarse(scan, model_rel, "model"))
+        if not alignments:
+            raise ScanError("no initial guess (the model gave no valid registration); scan skipped, chain kept")
+        best = max(alignments, key=lambda a: a.fit)
+        if best.fit < c.min_fit and cfg.recovery_yaws_deg and self.registrar is not None and self._previous:
+            t_rec = time.perf_counter()
+            for name, guess in self._model_yaw_hypotheses(points):
+                alignments.append(refiner.coarse(scan, guess, name))
+            best = max(alignments, key=lambda a: a.fit)
+            self.stats.recoveries += 1
+            self.stats.recovery_ms += (time.perf_counter() - t_rec) * 1e3
+        timings["coarse"] = (time.perf_counter() - t0) * 1e3 - timings["prepare"]
+        t2 = time.perf_counter()
+        if best.fit < c.min_fit:
+            fallback = model_rel if model_rel is not None else prediction
+            refiner.restart_map(scan, fallback)
+            self.stats.map_restarts += 1
+            cov = np.diag([1.0] * 3 + [0.1] * 3)  # nothing fitted: a weak constraint, not a confident one
+            reason = (f"no initial guess fits (best fit {best.fit:.2f} < min_fit {c.min_fit}); map rebuilt from "
+                      f"this scan, pose continued from the {'model' if model_rel is not None else 'velocity'} estimate")
+            return self._commit(stamp, reason, encoded, fallback, best.fit, cov, "fallback", model_rel, dt, timings)
+        fine = speculative if speculative is not None and best is alignments[0] else refiner.fine(scan, best)
+        if fine.fit < best.fit - c.ambiguity or not agree(fine.relative, best.relative, 2 * c.agreement_m,
+                                                          3 * c.agreement_deg):
+            fine = best  # the map pulled it away from a better scan fit: keep the coarse estimate
+        cov = refiner.covariance(fine, [a for a in alignments if a is not best])
+        refiner.accept(scan, fine.relative, dt, prediction)
+        timings["refine"] = (time.perf_counter() - t2) * 1e3
+        return self._commit(stamp, event, encoded, fine.relative, fine.fit, cov, best.candidate.split(":")[0],
+                            model_rel, dt, timings)
+
+    # ---------------------------------------------------------------- bookkeeping
+
+    def _commit(self, stamp: float, event: str | None, encoded: list[object] | None, relative: np.ndarray,
+                quality: float, covariance: np.ndarray, candidate: str, model_relative: np.ndarray | None,
+                dt: float | None, timings: dict[str, float]) -> StepResult:
+        first = candidate == "first"
+        if first and self.refiner is None:
+            self.reset()
+        if first and event is not None:
+            self.stats.resets += 1
+        ad = adjoint(self._pose)
+        self._pose_covariance = self._pose_covariance + ad @ covariance @ ad.T
+        self._pose = self._pose @ relative
+        if self.refiner is not None:
+            self._pose = self.refiner.pose.copy()
         self._previous = encoded
         self._previous_stamp = stamp
+        self.stats.candidates[candidate] = self.stats.candidates.get(candidate, 0) + 1
+        std = np.sqrt(max(float(np.linalg.eigvalsh(covariance[:3, :3]).max()), 0.0))
+        degenerate = not first and std > self.config.degenerate_std_m
+        self.stats.degenerate += int(degenerate)
+        return StepResult(stamp, relative.copy(), self.pose, float(quality), first, event, timings, dt,
+                          covariance, self._pose_covariance.copy(), candidate, model_relative, degenerate)
 
     def _check_stamp(self, stamp: float) -> str | None:
+        """Why this scan starts a new chain (None: it continues the chain). Changes nothing."""
         if not np.isfinite(stamp):
             raise ScanError(f"stamp {stamp} is not finite")
         last = self._previous_stamp
@@ -103,11 +293,9 @@ class OdometryPipeline:
         if stamp < last:
             if not self.config.reset_on_backwards:
                 raise ScanError(f"stamp went backwards ({stamp:.9f} < {last:.9f}); scan skipped")
-            self.reset()
             return f"stamp went backwards ({stamp:.9f} < {last:.9f}); odometry reset"
         gap = self.config.max_time_gap
         if gap > 0 and stamp - last > gap:
-            self.reset()
             return f"time jump of {stamp - last:.3f} s > max_time_gap {gap} s; odometry reset"
         return None
 

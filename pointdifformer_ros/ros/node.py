@@ -57,8 +57,9 @@ from std_srvs.srv import Trigger
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import body_twist, invert, lidar_to_base, transform_covariance
-from pointdifformer_ros.odometry.pipeline import (MAX_SAMPLINGS, OdometryPipeline, PipelineConfig, Registrar, StepResult,
-                                         covariance_from_quality)
+from pointdifformer_ros.odometry.pipeline import (INITIAL_GUESSES, MAX_SAMPLINGS, REFINEMENTS, OdometryPipeline,
+                                                  PipelineConfig, StepResult, covariance_from_quality)
+from pointdifformer_ros.registration import Registrar
 from pointdifformer_ros.pointcloud2 import read_scan, stamp_to_ns
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.ros.conversions import (copy_stamp, extrinsic_from_list, matrix_from_transform_msg, pose_msg,
@@ -111,6 +112,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("seed", _PIPE.seed, "point sampling seed (the same for every scan)", int_range=(0, 2**31 - 1)),
     ParamSpec("samplings", _PIPE.samplings, "independent samplings per scan, registrations averaged (cost x K)",
               int_range=(1, MAX_SAMPLINGS)),
+    ParamSpec("refinement", _PIPE.refinement, "map: the model's estimate refined against a local map (cm "
+              "precision); none: the model alone (the paper's mode)", choices=REFINEMENTS),
+    ParamSpec("initial_guess", _PIPE.initial_guess, "refinement's initial guesses: auto (model and constant "
+              "velocity, best fit wins), model, or velocity (no model pass; no recovery from knocks)",
+              choices=INITIAL_GUESSES),
     ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
     ParamSpec("base_frame", "base_link", "robot frame the odometry is expressed for"),
     ParamSpec("lidar_frame", "", "LiDAR frame; empty = the cloud's header.frame_id"),
@@ -125,11 +131,13 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("queue_size", 2, "scans waiting for the worker; when full the oldest is dropped",
               int_range=(1, 1000)),
     ParamSpec("path_length", 1000, "poses kept in ~/path; 0 disables ~/path", int_range=(0, 1_000_000)),
-    ParamSpec("covariance_mode", "quality", "pose covariance from the model's quality, or a constant",
-              choices=("quality", "constant")),
+    ParamSpec("covariance_mode", "estimate", "estimate: the refinement's (Hessian, residual, candidate "
+              "spread; accumulated for ~/odometry); quality: from the per-pair score; constant",
+              choices=("estimate", "quality", "constant")),
     ParamSpec("covariance_constant", 0.01, "diagonal pose variance when covariance_mode is constant",
               float_range=(1e-12, 1e6)),
-    ParamSpec("max_time_gap", _PIPE.max_time_gap, "a larger forward stamp jump (s) resets the chain; 0 disables",
+    ParamSpec("max_time_gap", _PIPE.max_time_gap, "forward stamp gaps (s) up to this are bridged, a larger one "
+              "resets the chain; 0 disables",
               float_range=(0.0, 1e6)),
     ParamSpec("reset_on_backwards", _PIPE.reset_on_backwards,
               "a stamp going backwards resets the chain (else that scan is skipped)"),
@@ -148,6 +156,8 @@ class NodeSettings:
     preprocess: PreprocessConfig
     seed: int
     samplings: int
+    refinement: str
+    initial_guess: str
     odom_frame: str
     base_frame: str
     lidar_frame: str
@@ -166,7 +176,8 @@ class NodeSettings:
     @property
     def pipeline(self) -> PipelineConfig:
         return PipelineConfig(preprocess=self.preprocess, seed=self.seed, samplings=self.samplings,
-                              max_time_gap=self.max_time_gap, reset_on_backwards=self.reset_on_backwards)
+                              max_time_gap=self.max_time_gap, reset_on_backwards=self.reset_on_backwards,
+                              refinement=self.refinement, initial_guess=self.initial_guess)
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> "NodeSettings":
@@ -203,7 +214,7 @@ class NodeSettings:
             raise UserError(f"parameter {str(exc).removeprefix('preprocess.')}") from None
         extrinsic = None if v["base_to_lidar"] is None else extrinsic_from_list(v["base_to_lidar"])
         return cls(model_path=v["model_path"], device=v["device"], preprocess=pre, seed=int(v["seed"]),
-                   samplings=int(v["samplings"]),
+                   samplings=int(v["samplings"]), refinement=v["refinement"], initial_guess=v["initial_guess"],
                    odom_frame=v["odom_frame"], base_frame=v["base_frame"], lidar_frame=v["lidar_frame"],
                    base_to_lidar=extrinsic, publish_tf=bool(v["publish_tf"]), invert_tf=bool(v["invert_tf"]),
                    qos_reliability=v["qos_reliability"], queue_size=int(v["queue_size"]),
@@ -347,7 +358,10 @@ class OdometryNode(Node):
         self.settings = declare_settings(self)
         s = self.settings
         self._warn = _WarnLimiter(self.get_logger())
-        if registrar is None:
+        pipeline_config = s.pipeline
+        if not pipeline_config.uses_model:
+            registrar, self.device, model = None, "cpu", "no model (initial_guess velocity)"
+        elif registrar is None:
             registrar, model = self._load_model(s)
         else:
             self.device, model = "cpu", f"a given {type(registrar).__name__}"
@@ -355,7 +369,10 @@ class OdometryNode(Node):
         if expected is not None and int(expected) != s.preprocess.num_points:
             raise UserError(f"parameter num_points is {s.preprocess.num_points} but the model expects {expected} "
                             f"points per scan: set num_points to {expected}")
-        self.pipeline = OdometryPipeline(registrar, s.pipeline)
+        try:
+            self.pipeline = OdometryPipeline(registrar, pipeline_config)
+        except UserError as exc:
+            raise UserError(f"parameter refinement: {exc}") from None
         self._tf2 = _import_tf2()
         self._tf_broadcaster = None
         self._tf_buffer = None
@@ -369,12 +386,12 @@ class OdometryNode(Node):
             self.get_logger().info("tf2_ros is not importable: TF output disabled (~/odometry is still published)")
         self._extrinsics: dict[str, np.ndarray] = {}
         self._path: deque[PoseStamped] = deque(maxlen=max(s.path_length, 1))
-        self._previous_ns: int | None = None
         self._reset_requested = threading.Event()
         self._stats = _Stats()
         self._stats_lock = threading.Lock()
         self._queue = LatestQueue(s.queue_size)
         self._reported_drops = 0
+        self._reported_degenerate = 0
         self._window_received = 0
 
         self.odometry_pub = self.create_publisher(Odometry, "~/odometry", 10)
@@ -392,7 +409,8 @@ class OdometryNode(Node):
         self.get_logger().info(
             f"PointDifformer odometry on '{self.resolve_topic_name('points')}' ({s.qos_reliability}) with "
             f"{model} on {self.device}; {s.odom_frame} -> {s.base_frame}, "
-            f"N={s.preprocess.num_points}, queue {s.queue_size}")
+            f"N={s.preprocess.num_points}, refinement {s.refinement}, initial guess {s.initial_guess}, "
+            f"queue {s.queue_size}")
 
     def _load_model(self, s: NodeSettings) -> tuple[Registrar, str]:
         """The exported model on the resolved device; every failure becomes one UserError line."""
@@ -405,7 +423,9 @@ class OdometryNode(Node):
         except UserError as exc:
             raise UserError(f"parameter device: {exc}") from None
         try:
-            registrar = load_registrar(s.model_path or None, device=self.device)
+            # one torch thread when the refinement runs beside the model (see load_registrar)
+            threads = 1 if s.refinement == "map" and self.device == "cpu" else None
+            registrar = load_registrar(s.model_path or None, device=self.device, cpu_threads=threads)
         except UserError:
             raise
         except Exception as exc:  # a broken install or file: still one line, not a traceback
@@ -462,7 +482,6 @@ class OdometryNode(Node):
         """Restart the odometry at identity and clear the path (worker thread or tests only)."""
         self.pipeline.reset()
         self._path.clear()
-        self._previous_ns = None
         with self._stats_lock:
             self._stats.resets += 1
 
@@ -476,15 +495,21 @@ class OdometryNode(Node):
         extrinsic = self.extrinsic(lidar_frame)
         scan = read_scan(msg)
         stamp_ns = stamp_to_ns(msg.header.stamp)
-        result = self.pipeline.process(stamp_ns / 1_000_000_000, scan.xyz)  # as the bag reader
-        if result.event:
+        result = self.pipeline.process(stamp_ns / 1_000_000_000, scan.xyz, scan.time)  # as the bag reader
+        if result.event and result.first:
             self._warn.warn("chain", result.event)
             self._path.clear()
-            self._previous_ns = None
             with self._stats_lock:
                 self._stats.resets += 1
+        elif result.event:  # the map was rebuilt; the pose goes on (REP-105: odom stays continuous)
+            self._warn.warn("map", result.event)
+        if result.degenerate:
+            std = np.sqrt(np.linalg.eigvalsh(result.covariance[:3, :3]))
+            self._warn.warn("degenerate", f"degenerate geometry at {_stamp_text(msg)}: translation standard "
+                            f"deviation up to {std.max():.2f} m along the least constrained direction "
+                            "(a corridor or open field?); the covariance says so")
         try:
-            outputs = self._outputs(msg, result, extrinsic, stamp_ns)
+            outputs = self._outputs(msg, result, extrinsic)
         except ScanError:
             # Overflow from an absurd motion: restart the chain rather than carry a non-finite pose.
             self.reset()
@@ -492,7 +517,6 @@ class OdometryNode(Node):
         if outputs.path is not None:
             self._path.append(_pose_stamped(outputs.odometry))
             outputs.path.poses = list(self._path)
-        self._previous_ns = stamp_ns
         return outputs
 
     def extrinsic(self, lidar_frame: str) -> np.ndarray:
@@ -520,28 +544,34 @@ class OdometryNode(Node):
         self.get_logger().info(f"LiDAR extrinsic {s.base_frame} -> {lidar_frame} taken from TF")
         return extrinsic
 
-    def _outputs(self, msg: PointCloud2, result: StepResult, extrinsic: np.ndarray, stamp_ns: int) -> ScanOutputs:
+    def _outputs(self, msg: PointCloud2, result: StepResult, extrinsic: np.ndarray) -> ScanOutputs:
         s = self.settings
         pose = lidar_to_base(result.pose, extrinsic)
         relative = lidar_to_base(result.relative, extrinsic)
-        covariance = transform_covariance(
-            covariance_from_quality(result.quality, s.covariance_mode, s.covariance_constant), extrinsic)
-        if result.first or self._previous_ns is None:
+        if s.covariance_mode == "estimate":
+            covariance = transform_covariance(result.covariance, extrinsic)
+            pose_covariance = transform_covariance(result.pose_covariance, extrinsic)
+        else:
+            covariance = transform_covariance(
+                covariance_from_quality(result.quality, s.covariance_mode, s.covariance_constant), extrinsic)
+            pose_covariance = covariance
+        if result.first or result.dt is None:
             linear, angular = np.zeros(3), np.zeros(3)
             twist_covariance = np.eye(6) * UNKNOWN_VARIANCE
         else:
-            dt = (stamp_ns - self._previous_ns) * 1e-9
+            dt = result.dt
             with np.errstate(over="ignore", invalid="ignore"):  # caught by the finiteness check below
                 linear, angular = body_twist(relative, dt)
                 twist_covariance = covariance / (dt * dt)
         for name, value in (("pose", pose), ("relative pose", relative), ("covariance", covariance),
-                            ("twist", np.r_[linear, angular]), ("twist covariance", twist_covariance)):
+                            ("pose covariance", pose_covariance), ("twist", np.r_[linear, angular]),
+                            ("twist covariance", twist_covariance)):
             if not np.all(np.isfinite(value)):
                 raise ScanError(f"non-finite {name}; odometry reset to keep NaN off the outputs")
         stamp = copy_stamp(msg.header.stamp)
         odom = Odometry(header=Header(stamp=stamp, frame_id=s.odom_frame), child_frame_id=s.base_frame)
         odom.pose.pose = pose_msg(pose)
-        odom.pose.covariance = covariance.reshape(-1)
+        odom.pose.covariance = pose_covariance.reshape(-1)
         odom.twist.twist = twist_msg(linear, angular)
         odom.twist.covariance = twist_covariance.reshape(-1)
         rel = PoseWithCovarianceStamped(header=Header(stamp=copy_stamp(msg.header.stamp), frame_id=s.base_frame))
@@ -593,11 +623,21 @@ class OdometryNode(Node):
             "latency_ms_max": round(max(latency), 2) if latency else 0.0,
             "processing_ms_mean": round(float(np.mean(processing)), 2) if processing else 0.0,
         }
+        pipe = self.pipeline.stats
+        values.update({f"initial_guess_{k}": v for k, v in sorted(pipe.candidates.items()) if k != "first"})
+        values.update(map_restarts=pipe.map_restarts, recoveries=pipe.recoveries,
+                      recovery_ms_mean=round(pipe.recovery_ms / pipe.recoveries, 1) if pipe.recoveries else 0.0,
+                      degenerate_scans=pipe.degenerate)
+        window_degenerate = pipe.degenerate - self._reported_degenerate
+        self._reported_degenerate = pipe.degenerate
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
-        status.level = DiagnosticStatus.WARN if window_dropped or drop_rate > 0 else DiagnosticStatus.OK
+        warn = window_dropped or drop_rate > 0 or window_degenerate
+        status.level = DiagnosticStatus.WARN if warn else DiagnosticStatus.OK
         status.message = (f"{len(latency)} scans in window, drop rate {100 * drop_rate:.1f} %, latency mean "
                           f"{values['latency_ms_mean']} ms, p95 {values['latency_ms_p95']} ms; "
-                          f"{published}/{received} published, {dropped} dropped, {skipped} skipped")
+                          f"{published}/{received} published, {dropped} dropped, {skipped} skipped"
+                          + (f"; {window_degenerate} degenerate scan(s) (poorly constrained direction)"
+                             if window_degenerate else ""))
         if window_received or latency:
             self.get_logger().info(status.message)
         return status

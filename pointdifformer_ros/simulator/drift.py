@@ -40,9 +40,9 @@ def kiss_icp_poses(frames: Iterable[Frame], deskew: bool | None = None) -> tuple
     ground truth is moved half a sweep on (see the module docstring) and the last frame dropped.
     The estimate is anchored at the first frame's ground truth, so both share the world frame.
     """
-    from pointdifformer_ros.evaluation.baselines import KissConfig, KissIcpOdometry
+    from pointdifformer_ros.evaluation.baselines import KissConfig, ScanToMapOdometry
 
-    odo = KissIcpOdometry(KissConfig(deskew=deskew))
+    odo = ScanToMapOdometry("kiss-icp", KissConfig(deskew=deskew))
     est, gt, timed = [], [], []
     for frame in frames:
         if frame.pose is None:

@@ -1,0 +1,260 @@
+"""Scan-to-map refinement: the model proposes, the map refines.
+
+Built from kiss-icp's own components (voxel hash map, ``align_points_to_map``, adaptive threshold,
+deskew, voxel grids) and small_gicp (a wide-basin scan-to-scan GICP step, its Hessian, a k-d tree).
+Per scan:
+
+1. ``prepare``: deskew with the current velocity over the scan's time span, KISS-ICP's two voxel
+   grids, and a small_gicp cloud with covariances and a k-d tree (the next scan's target);
+2. ``coarse``: from one initial guess, scan-to-scan GICP against the last accepted scan with a
+   wide gate (``coarse_max_distance``): the first step must admit the model's error;
+3. ``fine``: KISS-ICP's scan-to-map alignment from the chosen coarse result, behind its adaptive
+   3-sigma gate, then the fit check;
+4. ``accept``: the scan goes into the map at its pose (a wrong pose would corrupt the map for
+   every later scan, so only a checked one does).
+
+Fit score (:func:`fit_score`): the fraction of the scan's points whose nearest neighbour in the
+last accepted scan lies within ``fit_distance`` after alignment. The gate is tight on purpose: a
+wrong local minimum still finds many partners within a metre (walls slide along walls), few within
+a quarter of one.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pointdifformer_ros.errors import ScanError, UserError
+from pointdifformer_ros.geometry import adjoint, invert, nearest_rotation, se3_exp, se3_log
+
+INSTALL_HINT = "pip install kiss-icp small-gicp (or set refinement: none)"
+
+
+@dataclass(frozen=True)
+class RefinementConfig:
+    """Refinement settings (metres, seconds). The map side is KISS-ICP's defaults."""
+
+    max_range: float = 100.0
+    min_range: float = 0.0
+    deskew: bool = True  # when the scan carries per-point times
+    max_points_per_voxel: int = 20
+    initial_threshold: float = 2.0  # KISS-ICP's adaptive threshold before any motion is seen
+    min_motion_threshold: float = 0.1
+    coarse_voxel_size: float = 0.5  # small_gicp cloud (also KISS-ICP's frame_downsample grid)
+    coarse_max_distance: float = 1.5  # GICP gate of the coarse step: admits a proposal's error
+    coarse_iterations: int = 30
+    num_neighbors: int = 20
+    fit_distance: float = 0.25  # tight inlier gate of the fit score
+    min_fit: float = 0.3  # below it no candidate fits
+    agreement_m: float = 0.2  # two coarse results closer than this (and agreement_deg) agree
+    agreement_deg: float = 1.0
+    ambiguity: float = 0.05  # candidates within this fit of the best inflate the covariance
+    variance_floor_m: float = 0.02  # added standard deviation (m): ICP is overconfident
+    variance_floor_rad: float = 0.002
+    num_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.min_range < self.max_range:
+            raise UserError(f"refinement: need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
+        for name in ("coarse_voxel_size", "coarse_max_distance", "fit_distance", "agreement_m", "agreement_deg"):
+            if not getattr(self, name) > 0:
+                raise UserError(f"refinement.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.min_fit <= 1:
+            raise UserError(f"refinement.min_fit must be in [0, 1], got {self.min_fit}")
+
+
+@dataclass
+class PreparedScan:
+    """One scan ready for refinement (all float64, LiDAR frame)."""
+
+    frame: np.ndarray  # deskewed, range-cropped
+    map_points: np.ndarray  # KISS-ICP frame_downsample: what goes into the map
+    source: np.ndarray  # KISS-ICP source grid: what is aligned to the map
+    cloud: object  # small_gicp.PointCloud with covariances
+    tree: object  # small_gicp.KdTree over cloud
+    probe: np.ndarray  # subset of cloud points for the fit score
+
+
+@dataclass
+class Alignment:
+    """A relative pose (current scan in the previous scan's frame), how well it fits, and the GICP
+    normal equations at it (for the covariance)."""
+
+    relative: np.ndarray
+    fit: float
+    candidate: str
+    hessian: np.ndarray | None = None  # GICP H, right perturbation, order (rx, ry, rz, x, y, z)
+    error: float = 0.0
+    inliers: int = 0
+
+
+def require_libraries() -> None:
+    """Fail early, with the install hint, when kiss-icp or small_gicp is missing."""
+    for module in ("kiss_icp", "small_gicp"):
+        try:
+            __import__(module)
+        except ImportError:
+            raise UserError(f"map refinement needs the {module.replace('_', '-')} package: {INSTALL_HINT}") from None
+
+
+def agree(a: np.ndarray, b: np.ndarray, metres: float, degrees: float) -> bool:
+    """True when two poses differ by less than ``metres`` and ``degrees``."""
+    d = invert(a) @ b
+    angle = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1.0, 1.0)))
+    return bool(np.linalg.norm(d[:3, 3]) < metres and angle < degrees)
+
+
+class MapRefiner:
+    """Scan-to-map refinement state: the local map, the last accepted scan, pose and velocity."""
+
+    def __init__(self, config: RefinementConfig | None = None):
+        require_libraries()
+        import small_gicp
+        from kiss_icp.config import load_config
+        from kiss_icp.mapping import get_voxel_hash_map
+        from kiss_icp.preprocess import get_preprocessor
+        from kiss_icp.registration import get_registration
+        from kiss_icp.threshold import get_threshold_estimator
+        from kiss_icp.voxelization import voxel_down_sample
+
+        self.config = c = config or RefinementConfig()
+        kiss = load_config(None)
+        kiss.data.max_range, kiss.data.min_range, kiss.data.deskew = c.max_range, c.min_range, c.deskew
+        kiss.mapping.voxel_size = c.max_range / 100.0
+        kiss.mapping.max_points_per_voxel = c.max_points_per_voxel
+        kiss.adaptive_threshold.initial_threshold = c.initial_threshold
+        kiss.adaptive_threshold.min_motion_th = c.min_motion_threshold
+        kiss.registration.max_num_threads = c.num_threads
+        self._kiss = kiss
+        self._sg = small_gicp
+        self._voxel_down_sample = voxel_down_sample
+        self._preprocessor = get_preprocessor(kiss)
+        self._registration = get_registration(kiss)
+        self._new_map = lambda: get_voxel_hash_map(kiss)
+        self._new_threshold = lambda: get_threshold_estimator(kiss)
+        self.reset()
+
+    def reset(self) -> None:
+        """Empty map, pose at identity, no velocity."""
+        self.map = self._new_map()
+        self.threshold = self._new_threshold()
+        self.pose = np.eye(4)
+        self.velocity = np.zeros(6)  # body twist (v, w) per second, from the last accepted pair
+        self.previous: PreparedScan | None = None
+
+    # ---------------------------------------------------------------- per scan
+
+    def prepare(self, points: np.ndarray, times: np.ndarray | None, velocity: np.ndarray) -> PreparedScan:
+        """Deskew (with ``velocity``, a body twist per second), voxelise and build the GICP cloud of
+        one raw scan (N, 3). Changes no state."""
+        c = self.config
+        points = np.asarray(points, dtype=np.float64)[:, :3]
+        finite = np.isfinite(points).all(axis=1)
+        points = points[finite]
+        stamps = np.zeros(0)
+        if c.deskew and times is not None:
+            t = np.asarray(times, dtype=np.float64)[finite]
+            span = float(np.ptp(t)) if t.size else 0.0
+            if np.isfinite(t).all() and 0 < span < 1.0:  # KISS-ICP normalises times to the span
+                stamps = t
+        motion = se3_exp(velocity * float(np.ptp(stamps))) if stamps.size else np.eye(4)
+        frame = self._preprocessor.preprocess(points, stamps, motion)
+        voxel = self._kiss.mapping.voxel_size
+        map_points = self._voxel_down_sample(frame, voxel * 0.5)
+        source = self._voxel_down_sample(map_points, voxel * 1.5)
+        # KISS-ICP's frame_downsample grid (voxel / 2) doubles as the GICP cloud at the default sizes
+        same = abs(voxel * 0.5 - c.coarse_voxel_size) < 1e-9
+        cloud_points = map_points if same else self._voxel_down_sample(frame, c.coarse_voxel_size)
+        if len(cloud_points) < 3 * c.num_neighbors or len(source) < 10:
+            raise ScanError(f"scan has {len(cloud_points)} points after {c.coarse_voxel_size} m voxels "
+                            f"in [{c.min_range}, {c.max_range}] m; too few to refine")
+        cloud = self._sg.PointCloud(cloud_points)
+        tree = self._sg.KdTree(cloud, num_threads=c.num_threads)
+        self._sg.estimate_covariances(cloud, tree, num_neighbors=c.num_neighbors, num_threads=c.num_threads)
+        probe = cloud_points[:: max(1, len(cloud_points) // 2000)]
+        return PreparedScan(frame, map_points, source, cloud, tree, probe)
+
+    def predict(self, dt: float) -> np.ndarray:
+        """Constant-velocity prediction of the relative motion over ``dt`` seconds."""
+        return se3_exp(self.velocity * dt)
+
+    def coarse(self, scan: PreparedScan, guess: np.ndarray, candidate: str) -> Alignment:
+        """Wide-gate scan-to-scan GICP from ``guess`` (relative to the last accepted scan)."""
+        c = self.config
+        assert self.previous is not None
+        result = self._sg.align(self.previous.cloud, scan.cloud, self.previous.tree,
+                                init_T_target_source=nearest_rotation(guess), registration_type="GICP",
+                                max_correspondence_distance=c.coarse_max_distance,
+                                max_iterations=c.coarse_iterations, num_threads=c.num_threads)
+        relative = np.asarray(result.T_target_source, dtype=np.float64)
+        if not np.isfinite(relative).all():
+            return Alignment(nearest_rotation(guess), 0.0, candidate)
+        return Alignment(relative, self.fit(scan, relative), candidate, np.asarray(result.H, dtype=np.float64),
+                         float(result.error), int(result.num_inliers))
+
+    def fit(self, scan: PreparedScan, relative: np.ndarray) -> float:
+        """Fit score of ``relative`` (see the module docstring)."""
+        assert self.previous is not None
+        moved = scan.probe @ relative[:3, :3].T + relative[:3, 3]
+        _, sq = self.previous.tree.batch_nearest_neighbor_search(moved, num_threads=self.config.num_threads)
+        sq = np.asarray(sq, dtype=np.float64)
+        return float(np.mean(sq < self.config.fit_distance ** 2))
+
+    def fine(self, scan: PreparedScan, coarse: Alignment) -> Alignment:
+        """KISS-ICP's scan-to-map alignment from a coarse result (keeps the coarse normal equations)."""
+        guess = self.pose @ coarse.relative
+        sigma = self.threshold.get_threshold()
+        pose = self._registration.align_points_to_map(points=scan.source, voxel_map=self.map,
+                                                      initial_guess=nearest_rotation(guess),
+                                                      max_correspondance_distance=3 * sigma, kernel=sigma)
+        relative = invert(self.pose) @ np.asarray(pose, dtype=np.float64)
+        if not np.isfinite(relative).all():
+            return coarse
+        return Alignment(relative, self.fit(scan, relative), coarse.candidate, coarse.hessian, coarse.error,
+                         coarse.inliers)
+
+    def covariance(self, chosen: Alignment, others: list[Alignment]) -> np.ndarray:
+        """6x6 covariance (x, y, z, rx, ry, rz) of the chosen relative pose, in the previous scan's frame.
+
+        The GICP Hessian (at the coarse estimate, centimetres away), scaled by the reduced chi-square
+        of its residuals, plus a floor (ICP is overconfident), plus the spread of the candidates that
+        fit about as well as the chosen one (they disagree: the data cannot tell them apart).
+        """
+        c = self.config
+        right = np.eye(6) * 1e6  # no usable normal equations: unknown
+        if chosen.hessian is not None and chosen.inliers >= 6:
+            order = [3, 4, 5, 0, 1, 2]
+            h = chosen.hessian[np.ix_(order, order)]
+            scale = max(2.0 * chosen.error / max(3 * chosen.inliers - 6, 1), 1e-12)
+            inverse = np.linalg.pinv(h, rcond=1e-12, hermitian=True) * scale
+            if np.isfinite(inverse).all():
+                right = inverse
+        ad = adjoint(chosen.relative)  # right perturbation in the current frame -> left in the previous
+        cov = ad @ right @ ad.T
+        cov += np.diag([c.variance_floor_m ** 2] * 3 + [c.variance_floor_rad ** 2] * 3)
+        for other in others:
+            if other.fit >= chosen.fit - c.ambiguity:
+                d = se3_log(other.relative @ invert(chosen.relative))
+                cov += np.outer(d, d)
+        return 0.5 * (cov + cov.T)
+
+    def accept(self, scan: PreparedScan, relative: np.ndarray, dt: float | None, prediction: np.ndarray) -> None:
+        """Commit a checked scan: pose, velocity, adaptive threshold, map, previous scan."""
+        new_pose = self.pose @ relative
+        if self.previous is not None:
+            # KISS-ICP's model deviation: the estimate against the constant-velocity prediction
+            self.threshold.update_model_deviation(invert(self.pose @ prediction) @ new_pose)
+            if dt is not None and dt > 0:
+                self.velocity = se3_log(relative) / dt
+        self.pose = nearest_rotation(new_pose)
+        self.map.update(scan.map_points, self.pose)
+        self.previous = scan
+
+    def restart_map(self, scan: PreparedScan, relative: np.ndarray) -> None:
+        """No candidate fit: keep the pose continuous (REP-105) but rebuild the map from this scan."""
+        self.pose = nearest_rotation(self.pose @ relative)
+        self.map = self._new_map()
+        self.threshold = self._new_threshold()
+        self.velocity = np.zeros(6)
+        self.map.update(scan.map_points, self.pose)
+        self.previous = scan
