@@ -95,11 +95,12 @@ def ros():
         ctx.try_shutdown()
 
 
-def _node(ros, registrar=None, start_worker=False, args=(), **params):
-    """An OdometryNode with a test-double model (the model alone, its quality covariance: the scripted
-    registrar's poses are what is published); ``args`` are command-line ROS arguments."""
+def _node(ros, registrar=None, start_worker=False, args=(), model_alone=True, **params):
+    """An OdometryNode with a test-double model; ``args`` are command-line ROS arguments. With
+    ``model_alone`` (refinement none, quality covariance) the scripted poses are what is published."""
     ctx = ros.new(["odometry_node", "--ros-args", *args] if args else [])
-    params = {"refinement": "none", "covariance_mode": "quality", **params}
+    if model_alone:
+        params = {"refinement": "none", "covariance_mode": "quality", **params}
     overrides = [Parameter(k, value=v) for k, v in params.items()]
     return OdometryNode(registrar=registrar or ScriptedRegistrar(), start_worker=start_worker, context=ctx,
                         parameter_overrides=overrides)
@@ -138,7 +139,7 @@ def _yaml_params() -> dict:
 
 
 def test_yaml_matches_declared_defaults(ros):
-    node = _node(ros)
+    node = _node(ros, model_alone=False)
     try:
         declared = {}
         for name in PARAMETER_NAMES + ("use_sim_time",):

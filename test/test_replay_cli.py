@@ -159,7 +159,7 @@ def test_perturbations_raise_the_error_and_are_recorded(kitti_root, tmp_path):
                    "--drop-rate", "0.3", "--out", noisy]) == 0
     c, n = read_metrics(clean), read_metrics(noisy)
     assert n["input"]["perturbation"] == {"noise_sigma": 0.3, "crop_box": [-30.0, -15.0, -5.0, 0.0],
-                                          "drop_rate": 0.3}
+                                          "drop_rate": 0.3, "knocks": None, "drop_frames": 0}
     assert n["methods"]["icp"]["rte_norm_mae_cm"] > 2 * c["methods"]["icp"]["rte_norm_mae_cm"]
     box = tmp_path / "box"
     assert replay([kitti_root, "--no-model", "--baseline", "icp", "--crop-box", "0,-20,40,20", "--out", box]) == 0
@@ -170,10 +170,11 @@ def test_robustness_sweep(kitti_root, tmp_path, capsys):
     out = tmp_path / "rob"
     assert replay([kitti_root, "--no-model", "--baseline", "icp", "--limit", 5, "--robustness", "--out", out]) == 0
     table = capsys.readouterr().out
-    assert "sigma (m)" in table and "0.75" in table
+    assert "noise_sigma 0.75" in table and "drop_frames 10" in table and "knocks 22.5,2.5,0.5" in table
     doc = json.loads((out / "robustness.json").read_text())
-    assert [lv["noise_sigma"] for lv in doc["levels"]] == [0.25, 0.5, 0.75, 1.0]
-    errs = [lv["methods"]["icp"]["rte_mae_cm"] for lv in doc["levels"]]
+    assert [lv.get("noise_sigma") for lv in doc["levels"]] == [0.25, 0.5, 0.75, 1.0, None, None]
+    assert doc["levels"][4]["drop_frames"] == 10 and doc["levels"][5]["knocks"] == "22.5,2.5,0.5"
+    errs = [lv["methods"]["icp"]["rte_mae_cm"] for lv in doc["levels"][:4]]
     assert errs[-1] > errs[0]
 
 

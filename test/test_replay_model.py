@@ -52,7 +52,8 @@ def test_model_row_files_and_model_info(model_path, kitti_root, tmp_path):
     out = tmp_path / "out"
     assert run_replay([kitti_root, "--model", model_path, "--baseline", "icp", "--out", out]) == 0
     doc = json.loads((out / "metrics.json").read_text())
-    assert list(doc["methods"]) == ["pointdifformer", "icp"]
+    assert list(doc["methods"]) == ["pointdifformer", "pointdifformer-model", "icp"]
+    assert (out / "pointdifformer-model_trajectory_kitti.txt").is_file()
     m = doc["methods"]["pointdifformer"]
     assert set(metrics.METRIC_KEYS) <= set(m) and m["frames"] + m["skipped"] == 6
     reg = load_registrar(model_path)
@@ -80,8 +81,9 @@ def test_model_replay_is_deterministic(model_path, kitti_root, tmp_path):
         out = tmp_path / name
         assert run_replay([kitti_root, "--model", model_path, "--noise-sigma", "0.05", "--out", out]) == 0
         doc = json.loads((out / "metrics.json").read_text())
-        for key in metrics.TIMING_KEYS:
-            doc["methods"]["pointdifformer"].pop(key, None)
+        for method in doc["methods"].values():
+            for key in metrics.TIMING_KEYS:
+                method.pop(key, None)
         docs.append(doc)
     assert docs[0] == docs[1]
 

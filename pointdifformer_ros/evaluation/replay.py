@@ -468,7 +468,7 @@ def run(args: argparse.Namespace) -> int:
     runs, gt, stats = _run_all(names, make, reader, base, args)
     results = {name: evaluate_run(r, gt) for name, r in runs.items()}
     if stats:
-        results[MODEL_METHOD]["pipeline"] = stats
+        _add_pipeline_stats(results[MODEL_METHOD], stats)
     doc = {"methods": results, **header}
     print(format_table(results, title=_title(input_info, base)))
     if stats:
@@ -494,6 +494,14 @@ def _require_method_libraries(names: list[str], config: PipelineConfig) -> None:
             pkg = lib.replace("_", "-")
             raise UserError(f"--baseline {pkg if pkg != 'small-gicp' else 'icp'} needs the {pkg} package: "
                             f"pip install {pkg}") from None
+
+
+def _add_pipeline_stats(result: dict[str, object], stats: dict[str, object]) -> None:
+    """metrics.json: the counts under ``pipeline``; the recovery's cost is a runtime key."""
+    counts = {k: v for k, v in stats.items() if k != "recovery_ms"}
+    recoveries = int(stats["recoveries"])  # type: ignore[arg-type]
+    result["pipeline"] = counts
+    result["recovery_ms_mean"] = float(stats["recovery_ms"]) / recoveries if recoveries else None  # type: ignore[arg-type]
 
 
 def format_pipeline_stats(stats: dict[str, object]) -> str:

@@ -118,4 +118,7 @@ def kept_frames(count: int, max_gap: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng([int(seed), 2])
     gaps = rng.integers(1, max_gap + 1, size=count)
     kept = np.cumsum(np.r_[0, gaps])
-    return kept[kept < count]
+    kept = kept[kept < count]
+    if len(kept) == 1 and count > 1:  # a short sequence still gives one pair (its gap is < max_gap)
+        kept = np.array([0, count - 1])
+    return kept
