@@ -34,5 +34,5 @@ pointdifformer:
     # Stamps.
     max_time_gap: 1.0           # s; a larger forward jump resets the chain; 0 disables
     reset_on_backwards: true    # a stamp going backwards resets the chain (false: skip that scan)
-    diagnostics_period: 5.0     # s between ~/diagnostics messages and log summaries
+    diagnostics_period: 5.0     # s between /diagnostics messages and log summaries
     use_sim_time: false         # stamp diagnostics with /clock (bag playback with --clock)

@@ -152,7 +152,7 @@ def recorder():
     rec.subscribe(Odometry, f"{NODE}/odometry")
     rec.subscribe(PoseWithCovarianceStamped, f"{NODE}/relative_pose")
     rec.subscribe(PathMsg, f"{NODE}/path")
-    rec.subscribe(DiagnosticArray, f"{NODE}/diagnostics")
+    rec.subscribe(DiagnosticArray, "/diagnostics")  # every node's status, told apart by name
     yield rec
     rec.close()
 
@@ -196,9 +196,12 @@ def _odometry(recorder: Recorder, count: int, timeout: float = 120.0) -> list:
 
 
 def _diagnostics(recorder: Recorder, node: str = NODE) -> dict:
-    msgs = recorder.got(f"{node}/diagnostics")
-    assert msgs, "no diagnostics"
-    return {kv.key: kv.value for kv in msgs[-1].status[0].values}
+    """The values of ``node``'s latest "<name>: odometry" status on /diagnostics."""
+    name = f"{node.lstrip('/')}: odometry"
+    statuses = [s for m in recorder.got("/diagnostics") for s in m.status if s.name == name and s.values]
+    assert statuses, f"no {name!r} status on /diagnostics"
+    assert statuses[-1].hardware_id == "cpu"
+    return {kv.key: kv.value for kv in statuses[-1].values}
 
 
 def _check_against_offline(msgs: list, offline) -> None:
@@ -295,7 +298,6 @@ def test_flood_at_5x_drops_frames_but_stays_live(tmp_path, model_path, model_poi
     faster than that, so the rate is raised until scans arrive 3x faster than the pipeline ran
     offline on this machine: the test is about overload, whatever the model's speed.
     """
-    from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
 
     rate = max(5.0, 3 * 0.1 / offline[2])  # interval 0.1 s / rate <= a third of the time per scan
@@ -303,7 +305,6 @@ def test_flood_at_5x_drops_frames_but_stays_live(tmp_path, model_path, model_poi
                   diagnostics_period=0.5, max_time_gap=0.0)
     name = "/pointdifformer_flood"  # beside the module's node, on its own input topic
     recorder.subscribe(Odometry, f"{name}/odometry")
-    recorder.subscribe(DiagnosticArray, f"{name}/diagnostics")
     flood = NodeProcess(tmp_path / "flood.log", params, remaps=("__node:=pointdifformer_flood",
                                                                 "points:=/flood_points"))
     try:

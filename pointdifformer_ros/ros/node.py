@@ -16,8 +16,10 @@ message; a worker thread converts, registers and publishes, stamped with the clo
   previous scan's time (a moving frame has no other name).
 - ``~/path`` (nav_msgs/Path, the last ``path_length`` poses), TF ``odom_frame -> base_frame``
   (or ``base_frame -> odom_frame`` with ``invert_tf``) when tf2_ros is importable.
-- ``~/diagnostics`` (diagnostic_msgs/DiagnosticArray): counts, drop rate and latency, every
-  ``diagnostics_period`` seconds, and the same line in the log.
+- ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, where the aggregator and rqt_robot_monitor
+  look): status ``<node name>: odometry``, hardware_id the inference device, with counts, drop rate
+  and latency, every ``diagnostics_period`` seconds (through diagnostic_updater when it is
+  importable), and the same line in the log.
 
 Service ``~/reset`` (std_srvs/Trigger) restarts the pose at identity. A scan that cannot be used
 (bad cloud, bad stamp, model failure, invalid registration) is skipped with a rate-limited
@@ -134,7 +136,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               float_range=(0.0, 1e6)),
     ParamSpec("reset_on_backwards", _PIPE.reset_on_backwards,
               "a stamp going backwards resets the chain (else that scan is skipped)"),
-    ParamSpec("diagnostics_period", 5.0, "seconds between ~/diagnostics messages and log summaries",
+    ParamSpec("diagnostics_period", 5.0, "seconds between /diagnostics messages and log summaries",
               float_range=(0.1, 3600.0)),
 )
 PARAMETER_NAMES = tuple(p.name for p in PARAMETERS)
@@ -381,10 +383,9 @@ class OdometryNode(Node):
         self.odometry_pub = self.create_publisher(Odometry, "~/odometry", 10)
         self.relative_pub = self.create_publisher(PoseWithCovarianceStamped, "~/relative_pose", 10)
         self.path_pub = self.create_publisher(Path, "~/path", 10) if s.path_length > 0 else None
-        self.diagnostics_pub = self.create_publisher(DiagnosticArray, "~/diagnostics", 10)
+        self._start_diagnostics(s.diagnostics_period)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_subscription(PointCloud2, "points", self._on_cloud, points_qos(s.qos_reliability))
-        self.create_timer(s.diagnostics_period, self._on_diagnostics)
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         if start_worker:
@@ -571,6 +572,28 @@ class OdometryNode(Node):
             self._tf_broadcaster.sendTransform(outputs.transform)
 
     # -- diagnostics
+
+    def _start_diagnostics(self, period: float) -> None:
+        """Publish :meth:`diagnostics` on /diagnostics every ``period`` s: through a
+        diagnostic_updater.Updater (task "odometry", which it names "<node>: odometry") when that
+        package is importable, else directly, in the same form."""
+        try:
+            import diagnostic_updater
+        except ImportError:
+            self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+            self.create_timer(period, self._on_diagnostics)
+            return
+        self._updater = diagnostic_updater.Updater(self, period=period)
+        self._updater.setHardwareID(self.device)
+        self._updater.add("odometry", self._update_status)
+
+    def _update_status(self, stat: Any) -> Any:
+        """diagnostic_updater task: fill its DiagnosticStatusWrapper from :meth:`diagnostics`."""
+        status = self.diagnostics()
+        stat.summary(status.level, status.message)
+        for kv in status.values:
+            stat.add(kv.key, kv.value)
+        return stat
 
     def diagnostics(self) -> DiagnosticStatus:
         """Counters since start plus this window's drop rate and latency; resets the window."""
