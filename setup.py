@@ -21,7 +21,7 @@ INSTALL_REQUIRES = [
 EXTRAS_REQUIRE = {
     "sim": ["trimesh>=4.0", "embreex>=4.4"],  # pointdifformer simulate (and the embedded demo)
     "baselines": ["kiss-icp>=1.0", "small-gicp>=1.0"],  # replay --baseline kiss-icp / icp
-    "plots": ["matplotlib>=3.7"],  # replay's PNG plots
+    "plots": ["matplotlib>=3.5"],  # replay's PNG plots
     "test": ["pytest>=8", "evo>=1.28"],
 }
 EXTRAS_REQUIRE["all"] = sorted({r for name in ("sim", "baselines", "plots") for r in EXTRAS_REQUIRE[name]})
