@@ -17,10 +17,12 @@ INSTALL_REQUIRES = [
     "rosbags>=0.10",
     "PyYAML>=6.0",
     "tqdm>=4.64",
+    "kiss-icp>=1.0",  # the default map refinement (refinement: map)
+    "small-gicp>=1.0",
 ]
 EXTRAS_REQUIRE = {
     "sim": ["trimesh>=4.0", "embreex>=4.4"],  # pointdifformer simulate (and the embedded demo)
-    "baselines": ["kiss-icp>=1.0", "small-gicp>=1.0"],  # replay --baseline kiss-icp / icp
+    "baselines": ["genz-icp>=0.3"],  # replay --baseline genz-icp (kiss-icp and icp need only the core)
     "plots": ["matplotlib>=3.5"],  # replay's PNG plots
     "test": ["pytest>=8", "evo>=1.28"],
 }

@@ -44,7 +44,8 @@ def context():
 
 
 def _node(context: Context, period: float) -> OdometryNode:
-    overrides = [Parameter("base_frame", value="lidar"), Parameter("diagnostics_period", value=period)]
+    overrides = [Parameter("base_frame", value="lidar"), Parameter("diagnostics_period", value=period),
+                 Parameter("refinement", value="none")]  # the test double is the model alone
     return OdometryNode(registrar=StillRegistrar(), start_worker=False, context=context, parameter_overrides=overrides)
 
 

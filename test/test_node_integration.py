@@ -94,7 +94,7 @@ def offline(sim_bag, model_path, model_points):
     try:
         for frame in open_sequence(sim_bag):
             started = time.perf_counter()
-            result = pipeline.process(frame.stamp, frame.points)
+            result = pipeline.process(frame.stamp, frame.points, frame.time)  # times: deskew, as the node
             seconds.append(time.perf_counter() - started)
             stamps.append(round(frame.stamp * 1e9))
             poses.append(result.pose)

@@ -49,12 +49,12 @@ def _pins() -> dict[str, str]:
 
 def test_runtime_dependencies_have_lower_bounds_only(setup_kwargs):
     core = {canonicalize_name(Requirement(r).name) for r in setup_kwargs["install_requires"]}
-    assert {"numpy", "scipy", "torch", "torchdiffeq", "rosbags", "pyyaml", "tqdm"} <= core
+    assert {"numpy", "scipy", "torch", "torchdiffeq", "rosbags", "pyyaml", "tqdm", "kiss-icp", "small-gicp"} <= core
     for req in _requirements(setup_kwargs):
         assert req.specifier and all(spec.operator == ">=" for spec in req.specifier), str(req)
         assert "+" not in str(req.specifier), f"{req}: a local (CUDA/CPU) build tag"
     assert {"sim", "baselines", "plots", "test", "all"} <= set(setup_kwargs["extras_require"])
-    assert "kiss-icp>=1.0" in setup_kwargs["extras_require"]["all"]
+    assert "genz-icp>=0.3" in setup_kwargs["extras_require"]["all"]
 
 
 def test_requirements_txt_pins_satisfy_setup_py(setup_kwargs):

@@ -30,6 +30,9 @@ MAX_SAMPLINGS = 16
 REFINEMENTS = ("map", "none")
 INITIAL_GUESSES = ("auto", "model", "velocity")
 DEFAULT_RECOVERY_YAWS = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 180.0)
+# The odometry frame is the chain's first scan, so its pose is exact; a tiny variance keeps the
+# accumulated covariance positive definite, as downstream filters require.
+ORIGIN_VARIANCE = 1e-9
 
 
 @dataclass
@@ -115,7 +118,7 @@ class OdometryPipeline:
         self._previous: list[object] | None = None
         self._previous_stamp: float | None = None
         self._pose = np.eye(4)
-        self._pose_covariance = np.zeros((6, 6))
+        self._pose_covariance = np.eye(6) * ORIGIN_VARIANCE
         if self.refiner is not None:
             self.refiner.reset()
 
@@ -276,7 +279,7 @@ class OdometryPipeline:
         self._previous_stamp = stamp
         self.stats.candidates[candidate] = self.stats.candidates.get(candidate, 0) + 1
         std = np.sqrt(max(float(np.linalg.eigvalsh(covariance[:3, :3]).max()), 0.0))
-        degenerate = not first and std > self.config.degenerate_std_m
+        degenerate = self.refiner is not None and not first and std > self.config.degenerate_std_m
         self.stats.degenerate += int(degenerate)
         return StepResult(stamp, relative.copy(), self.pose, float(quality), first, event, timings, dt,
                           covariance, self._pose_covariance.copy(), candidate, model_relative, degenerate)
