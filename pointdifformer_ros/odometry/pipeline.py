@@ -12,6 +12,7 @@ random sampling happened to keep, and that part averages out (K times the model'
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -196,14 +197,19 @@ class OdometryPipeline:
             model = self._executor.submit(self._model_step, points, None if first else self._previous, model_timings)
         try:
             t0 = time.perf_counter()
-            scan = refiner.prepare(points, times, np.zeros(6) if first else refiner.velocity)
+            scan = refiner.prepare(points, times, np.zeros(6) if first else refiner.deskew_velocity)
             timings["prepare"] = (time.perf_counter() - t0) * 1e3
             alignments: list[Alignment] = []
             prediction = np.eye(4) if first else refiner.predict(float(dt))  # type: ignore[arg-type]
             speculative: Alignment | None = None
             if not first and cfg.initial_guess != "model":
                 alignments.append(refiner.coarse(scan, prediction, "velocity"))
-                speculative = refiner.fine(scan, alignments[0])  # while the model still runs
+                # While the model still runs: KISS-ICP's own step from the prediction when the coarse
+                # result confirms it (GICP may slide along a degenerate direction; the prior does not).
+                confirmed = agree(prediction, alignments[0].relative, 2 * cfg.refine.agreement_m,
+                                  3 * cfg.refine.agreement_deg)
+                start = dataclasses.replace(alignments[0], relative=prediction) if confirmed else alignments[0]
+                speculative = refiner.fine(scan, start)
             encoded, model_rel = None, None
             if model is not None:
                 try:
@@ -232,12 +238,12 @@ class OdometryPipeline:
                 alignments.append(refiner.coarse(scan, model_rel, "model"))
         if not alignments:
             raise ScanError("no initial guess (the model gave no valid registration); scan skipped, chain kept")
-        best = max(alignments, key=lambda a: a.fit)
+        best = _best(alignments, c.tie)
         if best.fit < c.min_fit and cfg.recovery_yaws_deg and self.registrar is not None and self._previous:
             t_rec = time.perf_counter()
             for name, guess in self._model_yaw_hypotheses(points):
                 alignments.append(refiner.coarse(scan, guess, name))
-            best = max(alignments, key=lambda a: a.fit)
+            best = _best(alignments, c.tie)
             self.stats.recoveries += 1
             self.stats.recovery_ms += (time.perf_counter() - t_rec) * 1e3
         timings["coarse"] = (time.perf_counter() - t0) * 1e3 - timings["prepare"]
@@ -255,7 +261,8 @@ class OdometryPipeline:
                                                           3 * c.agreement_deg):
             fine = best  # the map pulled it away from a better scan fit: keep the coarse estimate
         cov = refiner.covariance(fine, [a for a in alignments if a is not best])
-        refiner.accept(scan, fine.relative, dt, prediction)
+        smooth = agree(prediction, fine.relative, 2 * c.agreement_m, 3 * c.agreement_deg)
+        refiner.accept(scan, fine.relative, dt, prediction, smooth)
         timings["refine"] = (time.perf_counter() - t2) * 1e3
         return self._commit(stamp, event, encoded, fine.relative, fine.fit, cov, best.candidate.split(":")[0],
                             model_rel, dt, timings)
@@ -301,6 +308,13 @@ class OdometryPipeline:
         if gap > 0 and stamp - last > gap:
             return f"time jump of {stamp - last:.3f} s > max_time_gap {gap} s; odometry reset"
         return None
+
+
+def _best(alignments: list[Alignment], tie: float) -> Alignment:
+    """The best-fitting alignment; the first (the velocity guess, when run) wins a tie: where the
+    data cannot tell candidates apart (a corridor), the motion prior is the better bet."""
+    top = max(a.fit for a in alignments)
+    return next(a for a in alignments if a.fit >= top - tie)
 
 
 def average_registrations(regs: list[Registration]) -> np.ndarray:

@@ -6,8 +6,8 @@ Per scan:
 
 1. ``prepare``: deskew with the current velocity over the scan's time span, KISS-ICP's two voxel
    grids, and a small_gicp cloud with covariances and a k-d tree (the next scan's target);
-2. ``coarse``: from one initial guess, scan-to-scan GICP against the last accepted scan with a
-   wide gate (``coarse_max_distance``): the first step must admit the model's error;
+2. ``coarse``: from one initial guess, scan-to-scan GICP against the last accepted scan, first
+   with a wide gate, then a tight one (``coarse_gates``): the first step must admit the model's error;
 3. ``fine``: KISS-ICP's scan-to-map alignment from the chosen coarse result, behind its adaptive
    3-sigma gate, then the fit check;
 4. ``accept``: the scan goes into the map at its pose (a wrong pose would corrupt the map for
@@ -41,14 +41,15 @@ class RefinementConfig:
     initial_threshold: float = 2.0  # KISS-ICP's adaptive threshold before any motion is seen
     min_motion_threshold: float = 0.1
     coarse_voxel_size: float = 0.5  # small_gicp cloud (also KISS-ICP's frame_downsample grid)
-    coarse_max_distance: float = 1.5  # GICP gate of the coarse step: admits a proposal's error
+    coarse_gates: tuple[float, ...] = (3.0, 1.0)  # GICP gates of the coarse steps (m): wide, then tight
     coarse_iterations: int = 30
     num_neighbors: int = 20
     fit_distance: float = 0.25  # tight inlier gate of the fit score
-    min_fit: float = 0.3  # below it no candidate fits
+    min_fit: float = 0.4  # below it no candidate fits (right alignments score 0.6-0.7, wrong ones 0.2-0.4)
     agreement_m: float = 0.2  # two coarse results closer than this (and agreement_deg) agree
     agreement_deg: float = 1.0
     ambiguity: float = 0.05  # candidates within this fit of the best inflate the covariance
+    tie: float = 0.02  # candidates within this fit of the best tie: the velocity guess wins
     variance_floor_m: float = 0.02  # added standard deviation (m): ICP is overconfident
     variance_floor_rad: float = 0.002
     num_threads: int = 1
@@ -56,9 +57,11 @@ class RefinementConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.min_range < self.max_range:
             raise UserError(f"refinement: need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
-        for name in ("coarse_voxel_size", "coarse_max_distance", "fit_distance", "agreement_m", "agreement_deg"):
+        for name in ("coarse_voxel_size", "fit_distance", "agreement_m", "agreement_deg"):
             if not getattr(self, name) > 0:
                 raise UserError(f"refinement.{name} must be > 0, got {getattr(self, name)}")
+        if not self.coarse_gates or not all(g > 0 for g in self.coarse_gates):
+            raise UserError(f"refinement.coarse_gates must be positive distances, got {self.coarse_gates}")
         if not 0 <= self.min_fit <= 1:
             raise UserError(f"refinement.min_fit must be in [0, 1], got {self.min_fit}")
 
@@ -140,6 +143,7 @@ class MapRefiner:
         self.threshold = self._new_threshold()
         self.pose = np.eye(4)
         self.velocity = np.zeros(6)  # body twist (v, w) per second, from the last accepted pair
+        self.deskew_velocity = np.zeros(6)  # the velocity, when that pair moved smoothly
         self.previous: PreparedScan | None = None
 
     # ---------------------------------------------------------------- per scan
@@ -182,11 +186,13 @@ class MapRefiner:
         """Wide-gate scan-to-scan GICP from ``guess`` (relative to the last accepted scan)."""
         c = self.config
         assert self.previous is not None
-        result = self._sg.align(self.previous.cloud, scan.cloud, self.previous.tree,
-                                init_T_target_source=nearest_rotation(guess), registration_type="GICP",
-                                max_correspondence_distance=c.coarse_max_distance,
-                                max_iterations=c.coarse_iterations, num_threads=c.num_threads)
-        relative = np.asarray(result.T_target_source, dtype=np.float64)
+        start = nearest_rotation(guess)
+        for gate in c.coarse_gates:  # coarse to fine: the first gate admits the guess's error
+            result = self._sg.align(self.previous.cloud, scan.cloud, self.previous.tree, init_T_target_source=start,
+                                    registration_type="GICP", max_correspondence_distance=gate,
+                                    max_iterations=c.coarse_iterations, num_threads=c.num_threads)
+            start = np.asarray(result.T_target_source, dtype=np.float64)
+        relative = start
         if not np.isfinite(relative).all():
             return Alignment(nearest_rotation(guess), 0.0, candidate)
         return Alignment(relative, self.fit(scan, relative), candidate, np.asarray(result.H, dtype=np.float64),
@@ -238,14 +244,18 @@ class MapRefiner:
                 cov += np.outer(d, d)
         return 0.5 * (cov + cov.T)
 
-    def accept(self, scan: PreparedScan, relative: np.ndarray, dt: float | None, prediction: np.ndarray) -> None:
-        """Commit a checked scan: pose, velocity, adaptive threshold, map, previous scan."""
+    def accept(self, scan: PreparedScan, relative: np.ndarray, dt: float | None, prediction: np.ndarray,
+               smooth: bool = True) -> None:
+        """Commit a checked scan: pose, velocity, adaptive threshold, map, previous scan. ``smooth``:
+        the motion agreed with the constant-velocity prediction; only such a motion deskews the next
+        scan (an abrupt one, a knock, would smear it by metres)."""
         new_pose = self.pose @ relative
         if self.previous is not None:
             # KISS-ICP's model deviation: the estimate against the constant-velocity prediction
             self.threshold.update_model_deviation(invert(self.pose @ prediction) @ new_pose)
             if dt is not None and dt > 0:
                 self.velocity = se3_log(relative) / dt
+                self.deskew_velocity = self.velocity if smooth else np.zeros(6)
         self.pose = nearest_rotation(new_pose)
         self.map.update(scan.map_points, self.pose)
         self.previous = scan
@@ -256,5 +266,6 @@ class MapRefiner:
         self.map = self._new_map()
         self.threshold = self._new_threshold()
         self.velocity = np.zeros(6)
+        self.deskew_velocity = np.zeros(6)
         self.map.update(scan.map_points, self.pose)
         self.previous = scan
