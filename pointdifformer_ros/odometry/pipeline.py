@@ -47,7 +47,9 @@ class PipelineConfig:
     initial_guess: str = "auto"  # auto: model and constant velocity, best fit wins; or only one of them
     refine: RefinementConfig = field(default_factory=RefinementConfig)
     recovery_yaws_deg: tuple[float, ...] = DEFAULT_RECOVERY_YAWS  # tried when no primary candidate fits
-    degenerate_std_m: float = 0.1  # a translation standard deviation above this flags degenerate geometry
+    # translation condition number above which the geometry counts as degenerate: measured ~10 in
+    # streets (simulated urban, real KITTI), 80-115 on the simulated highway, 180-210 in the corridor
+    degenerate_condition: float = 150.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.samplings <= MAX_SAMPLINGS:
@@ -257,21 +259,21 @@ class OdometryPipeline:
                       f"this scan, pose continued from the {'model' if model_rel is not None else 'velocity'} estimate")
             return self._commit(stamp, reason, encoded, fallback, best.fit, cov, "fallback", model_rel, dt, timings)
         fine = speculative if speculative is not None and best is alignments[0] else refiner.fine(scan, best)
-        if fine.fit < best.fit - c.ambiguity or not agree(fine.relative, best.relative, 2 * c.agreement_m,
+        if fine.fit < best.fit - c.tie or not agree(fine.relative, best.relative, 2 * c.agreement_m,
                                                           3 * c.agreement_deg):
             fine = best  # the map pulled it away from a better scan fit: keep the coarse estimate
-        cov = refiner.covariance(fine, [a for a in alignments if a is not best])
+        cov, condition = refiner.covariance(fine, [a for a in alignments if a is not best])
         smooth = agree(prediction, fine.relative, 2 * c.agreement_m, 3 * c.agreement_deg)
         refiner.accept(scan, fine.relative, dt, prediction, smooth)
         timings["refine"] = (time.perf_counter() - t2) * 1e3
         return self._commit(stamp, event, encoded, fine.relative, fine.fit, cov, best.candidate.split(":")[0],
-                            model_rel, dt, timings)
+                            model_rel, dt, timings, degenerate=condition > cfg.degenerate_condition)
 
     # ---------------------------------------------------------------- bookkeeping
 
     def _commit(self, stamp: float, event: str | None, encoded: list[object] | None, relative: np.ndarray,
                 quality: float, covariance: np.ndarray, candidate: str, model_relative: np.ndarray | None,
-                dt: float | None, timings: dict[str, float]) -> StepResult:
+                dt: float | None, timings: dict[str, float], degenerate: bool = False) -> StepResult:
         first = candidate == "first"
         if first and self.refiner is None:
             self.reset()
@@ -285,8 +287,6 @@ class OdometryPipeline:
         self._previous = encoded
         self._previous_stamp = stamp
         self.stats.candidates[candidate] = self.stats.candidates.get(candidate, 0) + 1
-        std = np.sqrt(max(float(np.linalg.eigvalsh(covariance[:3, :3]).max()), 0.0))
-        degenerate = self.refiner is not None and not first and std > self.config.degenerate_std_m
         self.stats.degenerate += int(degenerate)
         return StepResult(stamp, relative.copy(), self.pose, float(quality), first, event, timings, dt,
                           covariance, self._pose_covariance.copy(), candidate, model_relative, degenerate)

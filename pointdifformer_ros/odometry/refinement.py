@@ -45,12 +45,15 @@ class RefinementConfig:
     coarse_iterations: int = 30
     num_neighbors: int = 20
     fit_distance: float = 0.25  # tight inlier gate of the fit score
-    min_fit: float = 0.4  # below it no candidate fits (right alignments score 0.6-0.7, wrong ones 0.2-0.4)
+    min_fit: float = 0.3  # below it no candidate fits (right alignments score 0.35-0.7 by overlap, wrong ones 0.2-0.3)
     agreement_m: float = 0.2  # two coarse results closer than this (and agreement_deg) agree
     agreement_deg: float = 1.0
     ambiguity: float = 0.05  # candidates within this fit of the best inflate the covariance
     tie: float = 0.02  # candidates within this fit of the best tie: the velocity guess wins
-    variance_floor_m: float = 0.02  # added standard deviation (m): ICP is overconfident
+    # ICP's Hessian is overconfident: scaled so that its standard deviations match the errors
+    # measured on simulated drives (x100 in variance, x10 in std), plus a floor
+    hessian_scale: float = 100.0
+    variance_floor_m: float = 0.02
     variance_floor_rad: float = 0.002
     num_threads: int = 1
 
@@ -219,22 +222,26 @@ class MapRefiner:
         return Alignment(relative, self.fit(scan, relative), coarse.candidate, coarse.hessian, coarse.error,
                          coarse.inliers)
 
-    def covariance(self, chosen: Alignment, others: list[Alignment]) -> np.ndarray:
-        """6x6 covariance (x, y, z, rx, ry, rz) of the chosen relative pose, in the previous scan's frame.
+    def covariance(self, chosen: Alignment, others: list[Alignment]) -> tuple[np.ndarray, float]:
+        """6x6 covariance (x, y, z, rx, ry, rz) of the chosen relative pose in the previous scan's
+        frame, and the condition number of its translation part (how unevenly the geometry
+        constrains the three directions: ~10 in a street, ~100 on a highway, ~200 in a corridor).
 
-        The GICP Hessian (at the coarse estimate, centimetres away), scaled by the reduced chi-square
-        of its residuals, plus a floor (ICP is overconfident), plus the spread of the candidates that
-        fit about as well as the chosen one (they disagree: the data cannot tell them apart).
+        The GICP Hessian (at the coarse estimate, centimetres away), scaled by the reduced
+        chi-square of its residuals and by ``hessian_scale``, plus a floor, plus the spread of the
+        candidates that fit about as well as the chosen one (the data cannot tell them apart).
         """
         c = self.config
         right = np.eye(6) * 1e6  # no usable normal equations: unknown
         if chosen.hessian is not None and chosen.inliers >= 6:
             order = [3, 4, 5, 0, 1, 2]
             h = chosen.hessian[np.ix_(order, order)]
-            scale = max(2.0 * chosen.error / max(3 * chosen.inliers - 6, 1), 1e-12)
+            scale = max(2.0 * chosen.error / max(3 * chosen.inliers - 6, 1), 1e-12) * c.hessian_scale
             inverse = np.linalg.pinv(h, rcond=1e-12, hermitian=True) * scale
             if np.isfinite(inverse).all():
                 right = inverse
+        eig = np.linalg.eigvalsh(right[:3, :3])
+        condition = float(eig[-1] / max(eig[0], 1e-300))
         ad = adjoint(chosen.relative)  # right perturbation in the current frame -> left in the previous
         cov = ad @ right @ ad.T
         cov += np.diag([c.variance_floor_m ** 2] * 3 + [c.variance_floor_rad ** 2] * 3)
@@ -242,7 +249,7 @@ class MapRefiner:
             if other.fit >= chosen.fit - c.ambiguity:
                 d = se3_log(other.relative @ invert(chosen.relative))
                 cov += np.outer(d, d)
-        return 0.5 * (cov + cov.T)
+        return 0.5 * (cov + cov.T), condition
 
     def accept(self, scan: PreparedScan, relative: np.ndarray, dt: float | None, prediction: np.ndarray,
                smooth: bool = True) -> None:

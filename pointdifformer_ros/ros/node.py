@@ -505,10 +505,10 @@ class OdometryNode(Node):
         elif result.event:  # the map was rebuilt; the pose goes on (REP-105: odom stays continuous)
             self._warn.warn("map", result.event)
         if result.degenerate:
-            std = np.sqrt(np.linalg.eigvalsh(result.covariance[:3, :3]))
-            self._warn.warn("degenerate", f"degenerate geometry at {_stamp_text(msg)}: translation standard "
-                            f"deviation up to {std.max():.2f} m along the least constrained direction "
-                            "(a corridor or open field?); the covariance says so")
+            w, v = np.linalg.eigh(result.covariance[:3, :3])
+            self._warn.warn("degenerate", f"degenerate geometry at {_stamp_text(msg)}: the scan barely constrains "
+                            f"the LiDAR direction {np.round(v[:, -1], 2).tolist()} (standard deviation "
+                            f"{np.sqrt(w[-1]):.3f} m; a corridor or tunnel?); the covariance carries it")
         try:
             outputs = self._outputs(msg, result, extrinsic)
         except ScanError:

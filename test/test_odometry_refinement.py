@@ -1,0 +1,174 @@
+"""The map refinement in the one pipeline: bridged gaps, knocks, degenerate geometry, covariance, safety."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pointdifformer_ros.errors import ScanError
+from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
+from pointdifformer_ros.evaluation.robustness import Knocks, kept_frames
+from pointdifformer_ros.geometry import invert, make_pose, transform_points
+from pointdifformer_ros.model.runtime import load_registrar
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
+from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
+
+
+def _errors(relative: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    e = invert(truth) @ relative
+    angle = np.degrees(np.arccos(np.clip((np.trace(e[:3, :3]) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(e[:3, 3])), float(angle)
+
+
+@pytest.fixture(scope="module")
+def urban():
+    return list(simulate_sequence(SimConfig(preset="urban", sensor="hdl64", frames=24, seed=4242, traffic=False)))
+
+
+@pytest.fixture(scope="module")
+def corridor():
+    return list(simulate_sequence(SimConfig(preset="corridor", sensor="hdl64", frames=12, seed=4243, traffic=False)))
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_registrar(cpu_threads=1)
+
+
+def _run(pipeline, frames, knocks=None):
+    """(results, true relative motions) over frames; knocks: {index: 4x4} applied to the scans."""
+    results, truths, previous = [], [], None
+    for i, f in enumerate(frames):
+        pose, points = f.pose, f.points
+        if knocks and i in knocks:
+            pose, points = pose @ knocks[i], transform_points(invert(knocks[i]), f.points)
+        results.append(pipeline.process(f.stamp, points, f.time))
+        truths.append(np.eye(4) if previous is None else invert(previous) @ pose)
+        previous = pose
+    return results, truths
+
+
+def test_velocity_refinement_tracks_the_drive_as_kiss_icp_does(urban):
+    results, truths = _run(OdometryPipeline(None, PipelineConfig(initial_guess="velocity")), urban)
+    errors = np.array([_errors(r.relative, t) for r, t in zip(results[1:], truths[1:])])
+    kiss = ScanToMapOdometry("kiss-icp")
+    kiss.step(urban[0].points, urban[0].time)
+    kiss_errors = np.array([_errors(kiss.step(f.points, f.time), t) for f, t in zip(urban[1:], truths[1:])])
+    rmse = lambda e: float(np.sqrt(np.mean(e ** 2)))  # noqa: E731
+    assert rmse(errors[:, 0]) <= 1.05 * rmse(kiss_errors[:, 0]) + 0.005
+    assert rmse(errors[:, 1]) <= 1.05 * rmse(kiss_errors[:, 1]) + 0.01
+    assert np.all(errors[5:, 0] < 0.1) and np.all(errors[:, 1] < 1.0)  # past KISS-ICP's start-up threshold
+    assert all(r.candidate == "velocity" for r in results[1:]) and not any(r.event for r in results)
+
+
+def _failures(errors: np.ndarray, metres: float, degrees: float) -> int:
+    return int(np.sum((errors[:, 0] >= metres) | (errors[:, 1] >= degrees)))
+
+
+def test_dropped_frames_are_bridged_with_a_time_aware_prediction(urban):
+    kept = kept_frames(len(urban), 5, seed=3)
+    frames = [urban[i] for i in kept]
+    assert np.diff(kept).max() > 2  # real gaps of several frames
+    pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity"))  # default max_time_gap: bridged
+    results, truths = _run(pipeline, frames)
+    assert not any(r.first for r in results[1:]) and pipeline.stats.resets == 0
+    assert [r.dt for r in results[1:]] == pytest.approx(np.diff(kept) * 0.1, abs=1e-6)
+    errors = np.array([_errors(r.relative, t) for r, t in zip(results[1:], truths[1:])])
+    kiss = ScanToMapOdometry("kiss-icp")
+    kiss.step(frames[0].points, frames[0].time)
+    kiss_errors = np.array([_errors(kiss.step(f.points, f.time), t) for f, t in zip(frames[1:], truths[1:])])
+    assert _failures(errors, 2.0, 5.0) == 0
+    assert _failures(errors, 0.3, 1.0) <= 1 and _failures(errors, 0.3, 1.0) < _failures(kiss_errors, 0.3, 1.0)
+    assert np.median(errors[:, 0]) < 0.05
+
+
+@pytest.mark.parametrize("yaw, rescuer", [(20.0, "model"), (45.0, "recovery")])
+def test_the_model_rescues_a_knock_that_the_motion_prior_cannot(urban, model, yaw, rescuer):
+    """Scan 8 seen from a frame turned by ``yaw``: beyond the constant-velocity basin, within the
+    model's (20 deg) or the yaw-hypothesis recovery's (45 deg)."""
+    frames = urban[:9]
+    knocks = {8: make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))}
+    alone, truths = _run(OdometryPipeline(None, PipelineConfig(initial_guess="velocity")), frames, knocks)
+    assert alone[8].candidate == "fallback" and _errors(alone[8].relative, truths[8])[1] > yaw - 1
+    pipeline = OdometryPipeline(model, PipelineConfig())
+    both, _ = _run(pipeline, frames, knocks)
+    translation, rotation = _errors(both[8].relative, truths[8])
+    assert translation < 0.3 and rotation < 1.0
+    assert both[8].candidate == rescuer and both[8].model_relative is not None
+    assert pipeline.stats.recoveries == (1 if rescuer == "recovery" else 0) and pipeline.stats.map_restarts == 0
+
+
+def test_corridor_geometry_shows_in_the_covariance(corridor):
+    pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity"))
+    results, _ = _run(pipeline, corridor)
+    covs = np.array([r.covariance[:3, :3] for r in results[1:]])  # LiDAR frame ~ corridor frame here
+    # the corridor runs along the LiDAR's x axis: that is the direction the walls do not constrain
+    assert covs[:, 0, 0].mean() > 3 * covs[:, 1, 1].mean()
+    assert pipeline.stats.degenerate >= 1 and any(r.degenerate for r in results)
+    worst = max(results[1:], key=lambda r: r.covariance[0, 0])
+    _, vectors = np.linalg.eigh(worst.covariance[:3, :3])
+    assert abs(vectors[0, -1]) > 0.9
+
+
+def test_pose_covariance_accumulates_in_the_odometry_frame(urban):
+    results, _ = _run(OdometryPipeline(None, PipelineConfig(initial_guess="velocity")), urban[:5])
+    assert np.allclose(results[0].pose_covariance, np.eye(6) * 1e-9)
+    for before, now in zip(results[:-1], results[1:]):
+        r, t = before.pose[:3, :3], before.pose[:3, 3]
+        skew = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        ad = np.block([[r, skew @ r], [np.zeros((3, 3)), r]])  # left perturbation, (x, y, z, rx, ry, rz)
+        np.testing.assert_allclose(now.pose_covariance, before.pose_covariance + ad @ now.covariance @ ad.T,
+                                   rtol=1e-9, atol=1e-15)
+        assert np.trace(now.pose_covariance) > np.trace(before.pose_covariance)
+        assert np.all(np.linalg.eigvalsh(now.covariance) > 0)
+
+
+def test_a_failing_scan_changes_nothing_not_even_a_due_reset(urban):
+    pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", max_time_gap=1.0))
+    for f in urban[:3]:
+        pipeline.process(f.stamp, f.points, f.time)
+    pose, stats = pipeline.pose, (pipeline.stats.resets, dict(pipeline.stats.candidates))
+    late = urban[3].stamp + 5.0  # a time jump that would reset the chain ...
+    with pytest.raises(ScanError):
+        pipeline.process(late, urban[3].points[:20], None)  # ... on a scan that cannot be used
+    np.testing.assert_array_equal(pipeline.pose, pose)
+    assert (pipeline.stats.resets, pipeline.stats.candidates) == stats
+    step = pipeline.process(urban[3].stamp, urban[3].points, urban[3].time)  # the chain goes on
+    assert not step.first and step.event is None
+    reset = pipeline.process(urban[4].stamp + 5.0, urban[4].points, urban[4].time)
+    assert reset.first and "time jump" in reset.event and pipeline.stats.resets == 1
+    np.testing.assert_array_equal(reset.pose, np.eye(4))
+
+
+def test_no_fitting_guess_rebuilds_the_map_and_keeps_the_pose_continuous(urban, corridor):
+    pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", recovery_yaws_deg=()))
+    for f in urban[:4]:
+        pipeline.process(f.stamp, f.points, f.time)
+    before = pipeline.pose
+    elsewhere = corridor[0]  # another place entirely
+    result = pipeline.process(urban[4].stamp, elsewhere.points, elsewhere.time)
+    assert result.candidate == "fallback" and not result.first and "map rebuilt" in result.event
+    assert pipeline.stats.map_restarts == 1
+    np.testing.assert_allclose(result.pose, before @ result.relative)  # continuous: REP-105's odom
+    assert np.linalg.norm(result.relative[:3, 3]) < 2.0  # the prediction, not a jump
+    assert result.covariance[0, 0] >= 1.0  # a weak constraint
+    follow = pipeline.process(urban[5].stamp, corridor[1].points, corridor[1].time)
+    assert follow.event is None and follow.candidate == "velocity"  # the rebuilt map serves the next scan
+
+
+def test_kept_frames_and_knocks_are_seeded():
+    kept = kept_frames(100, 10, seed=7)
+    assert kept[0] == 0 and np.all((np.diff(kept) >= 1) & (np.diff(kept) <= 10)) and kept[-1] < 100
+    np.testing.assert_array_equal(kept, kept_frames(100, 10, seed=7))
+    assert not np.array_equal(kept, kept_frames(100, 10, seed=8))
+    assert len(set(np.diff(kept).tolist())) >= 6  # gaps spread over 1..10
+    np.testing.assert_array_equal(kept_frames(5, 1, seed=0), np.arange(5))
+    knocks = Knocks(22.5, 2.5, 0.5)
+    hits = [knocks.transform(3, i) for i in range(400)]
+    share = np.mean([h is not None for h in hits])
+    assert 0.4 < share < 0.6
+    yaws = np.degrees([np.arctan2(h[1, 0], h[0, 0]) for h in hits if h is not None])
+    shifts = np.array([h[:2, 3] for h in hits if h is not None])
+    assert np.abs(yaws).max() <= 22.5 and np.abs(yaws).max() > 20 and np.abs(shifts).max() <= 2.5
+    again = [knocks.transform(3, i) for i in range(400)]
+    assert all((a is None and b is None) or np.array_equal(a, b) for a, b in zip(hits, again))
