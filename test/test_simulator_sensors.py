@@ -92,3 +92,54 @@ def test_time_is_monotonic_within_the_sweep(vlp16_scan):
     # Within a firing (one column) points go up the rings.
     same = np.diff(scan.column) == 0
     assert np.all(np.diff(scan.ring.astype(int))[same] > 0)
+
+
+def _angles(dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = dirs.reshape(-1, 3)
+    return np.degrees(np.arctan2(d[:, 1], d[:, 0])), np.degrees(np.arcsin(np.clip(d[:, 2], -1, 1)))
+
+
+@pytest.mark.parametrize("name,fov,rate", [("avia", (-35.2, 35.2, -38.6, 38.6), 240_000),
+                                           ("mid360", (-180.0, 180.0, -7.0, 52.0), 200_000)])
+def test_solid_state_field_of_view_and_point_rate(name, fov, rate):
+    s = SENSORS[name]
+    assert s.rate_hz == 10.0 and not s.repeats
+    assert s.columns * s.rings * s.rate_hz == rate  # rays fired per second
+    dirs = s.ray_directions(3)
+    assert dirs.shape == (s.columns, s.rings, 3) and np.allclose(np.linalg.norm(dirs, axis=-1), 1.0)
+    az, el = _angles(dirs)
+    assert az.min() >= fov[0] - 1e-6 and az.max() <= fov[1] + 1e-6
+    assert el.min() >= fov[2] - 1e-6 and el.max() <= fov[3] + 1e-6
+    # the pattern spans its field of view in one scan
+    assert az.max() - az.min() > 0.9 * (fov[1] - fov[0]) and el.max() - el.min() > 0.9 * (fov[3] - fov[2])
+
+
+@pytest.mark.parametrize("name", ["avia", "mid360"])
+def test_solid_state_pattern_does_not_repeat_but_is_deterministic(name):
+    s = SENSORS[name]
+    assert np.array_equal(s.ray_directions(5), s.ray_directions(5))
+
+    def cells(frame: int) -> set:
+        az, el = _angles(s.ray_directions(frame))
+        return set(zip(np.floor(az).astype(int), np.floor(el).astype(int)))
+
+    one = cells(0)
+    ten = set().union(*(cells(f) for f in range(10)))
+    assert len(ten) > 1.15 * len(one)  # coverage grows with integration time: new directions each scan
+    assert not np.allclose(s.ray_directions(0), s.ray_directions(1), atol=1e-3)
+    spin = SENSORS["vlp16"]
+    assert spin.repeats and np.array_equal(spin.ray_directions(0), spin.ray_directions(7))
+
+
+@pytest.mark.parametrize("name", ["avia", "mid360"])
+def test_solid_state_scan_points_lie_on_their_frame_rays(name):
+    sim = Simulator(SimConfig(sensor=name, frames=3, seed=2, distortion=False, traffic=False))
+    scans = [sim.scan(i) for i in (1, 2)]
+    for i, scan in zip((1, 2), scans):
+        dirs = sim.sensor.ray_directions(i)[scan.column, scan.ring]
+        unit = scan.points / np.linalg.norm(scan.points, axis=1, keepdims=True)
+        assert np.allclose(unit, dirs, atol=1e-4)
+        half = 0.5 * sim.sensor.period
+        assert np.all(np.diff(scan.time) >= 0) and scan.time.min() >= -half and scan.time.max() < half
+        assert len(scan.points) > 3000
+    assert np.array_equal(sim.scan(1).points, scans[0].points)  # same frame, same scan

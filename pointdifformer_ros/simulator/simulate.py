@@ -116,8 +116,9 @@ class Simulator:
             self.scene.actors = []
         self.caster = RayCaster(self.scene.static)
         self._actor_radii = self.scene.actor_radii if self.scene.actors else np.zeros(0)
-        self._dirs = self.sensor.ray_directions().astype(np.float32)  # (C, R, 3) sensor frame
-        self._body = self.sensor.body_mask().reshape(-1)
+        self._fixed: tuple[np.ndarray, np.ndarray] | None = None
+        if self.sensor.repeats:
+            self._fixed = self._rays(0)
         self._col_times = self.sensor.column_times()
 
     def _trajectory(self) -> tuple[Trajectory, np.ndarray]:
@@ -133,6 +134,12 @@ class Simulator:
 
     def __len__(self) -> int:
         return len(self.stamps)
+
+    def _rays(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Scan ``index``'s (C, R, 3) beam directions in the sensor frame and (C * R,) ego-body mask."""
+        if self._fixed is not None:
+            return self._fixed
+        return self.sensor.ray_directions(index).astype(np.float32), self.sensor.body_mask(index).reshape(-1)
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
@@ -152,7 +159,8 @@ class Simulator:
         cols, rings = sensor.columns, sensor.rings
         times = stamp + self._col_times if cfg.distortion else np.full(cols, stamp)
         poses = self.trajectory.poses(times)  # (C, 4, 4): each column's sensor pose
-        dirs_world = np.matmul(self._dirs, poses[:, :3, :3].transpose(0, 2, 1).astype(np.float32)).reshape(-1, 3)
+        dirs, body = self._rays(index)
+        dirs_world = np.matmul(dirs, poses[:, :3, :3].transpose(0, 2, 1).astype(np.float32)).reshape(-1, 3)
         origins = np.repeat(poses[:, :3, 3], rings, axis=0)
 
         dist, face = self.caster.cast_through(origins, dirs_world, rng)
@@ -169,13 +177,13 @@ class Simulator:
 
         ring = np.tile(np.arange(rings, dtype=np.uint16), cols)
         column = np.repeat(np.arange(cols, dtype=np.int32), rings)
-        keep, rng_range, intensity = self._sensor_model(dist, dirs_world, normals, refl, ring, rng)
+        keep, rng_range, intensity = self._sensor_model(dist, dirs_world, normals, refl, ring, body, rng)
         rain = self.preset.rain
         if rain is not None:
             drop = rng.random(len(dist)) < rain.drop_probability
             drop_range = sensor.min_range + rng.exponential(rain.drop_range, len(dist))
             closer = drop & (drop_range < np.where(keep, rng_range, np.inf)) & (drop_range < sensor.max_range) & \
-                ~self._body
+                ~body
             rng_range = np.where(closer, drop_range, rng_range)
             dist = np.where(closer, drop_range, dist)
             intensity = np.where(closer, rng.uniform(0.0, 0.06, len(dist)), intensity)
@@ -183,7 +191,7 @@ class Simulator:
             dynamic &= ~closer
             keep |= closer
 
-        local = self._dirs.reshape(-1, 3)[keep] * rng_range[keep, None]
+        local = dirs.reshape(-1, 3)[keep] * rng_range[keep, None]
         return SimScan(
             stamp=stamp, pose=self.trajectory.poses(stamp),
             points=local.astype(np.float32), intensity=intensity[keep].astype(np.float32), ring=ring[keep],
@@ -227,7 +235,7 @@ class Simulator:
             dynamic[idx] = True
 
     def _sensor_model(self, dist: np.ndarray, dirs: np.ndarray, normals: np.ndarray, refl: np.ndarray,
-                      ring: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      ring: np.ndarray, body: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Detection, dropout, range noise and intensity -> (kept mask, measured range, intensity)."""
         sensor = self.sensor
         in_range = (dist >= sensor.min_range) & (dist <= sensor.max_range)
@@ -245,7 +253,7 @@ class Simulator:
         keep = in_range & (u[0] < p_detect) & (u[1] >= dropout)
         measured = r + self.noise_sigma * rng.standard_normal(len(dist))
         keep &= measured >= sensor.min_range
-        keep &= ~self._body
+        keep &= ~body
         fade = np.exp(-(r / sensor.intensity_falloff_m) ** 1.5)
         raw = refl * sensor.intensity_gain * (0.75 + 0.25 * cos_inc) * fade * sensor.ring_gain[ring] * \
             (1.0 + 0.08 * rng.standard_normal(len(dist)))
