@@ -19,6 +19,7 @@ from pointdifformer_ros.training.augment import augment_scan, rain_clutter, rand
 from pointdifformer_ros.training.config import (
     AugmentConfig,
     CropAug,
+    MotionConfig,
     NoiseAug,
     RainAug,
     SingleScanConfig,
@@ -190,6 +191,72 @@ def test_validation_pairs_use_the_clean_variant_and_max_pairs():
     for i in range(len(ds)):
         _, ref_i, src_i = ds.pairs[i]
         np.testing.assert_array_equal(ds[i]["ref_points"].numpy(), pts[ref_i, 0])
+
+
+# ---------------------------------------------------------------- the global registrar's distribution (config/train_global.yaml)
+
+
+def test_gap_pairs_cover_gaps_1_to_15_and_drop_those_moving_too_far():
+    world = np.random.default_rng(6).uniform(-20, 20, (64, 3))
+    seq = _cached_from_points(world, synthetic_poses(30, step=0.8, yaw_rate_deg=0.0))
+    ds = tdata.PairDataset([seq], gaps=range(1, 16), train=True, max_translation=10.0)
+    gaps = ds.pairs[:, 2] - ds.pairs[:, 1]
+    moved = np.linalg.norm(seq.poses[ds.pairs[:, 2], :3, 3] - seq.poses[ds.pairs[:, 1], :3, 3], axis=1)
+    assert set(gaps) == set(range(1, 13))  # 0.8 m per frame: gaps 13-15 move more than 10 m
+    assert moved.max() <= 10.0 and len(ds) == sum(30 - g for g in range(1, 13))
+    assert all(ds[i]["translation"][0] > 0.7 for i in range(0, len(ds), 7))  # real pairs: forward, unreversed
+
+
+def _motions(ds, epochs: int = 1, check: bool = True):
+    """(items, 6) t and yaw, pitch, roll of the synthetic-motion items; ``check``: src maps onto ref."""
+    first = len(ds.pairs) + ds.num_single
+    out = []
+    for epoch in range(epochs):
+        for i in range(first, len(ds)):
+            item = ds[epoch * len(ds) + i]
+            r, t = item["rotation"].double().numpy(), item["translation"].double().numpy()
+            if check:
+                np.testing.assert_allclose(item["src_points"].double().numpy() @ r.T + t,
+                                           item["ref_points"].double().numpy(), atol=1e-3)
+            out.append(np.r_[t, Rotation.from_matrix(r).as_euler("ZYX", degrees=True)])  # yaw, pitch, roll
+    return np.array(out)
+
+
+def test_synthetic_motions_cover_the_ranges_and_are_not_centred_on_zero():
+    world = np.random.default_rng(7).uniform(-20, 20, (64, 3))
+    seq = _cached_from_points(world, synthetic_poses(10), variants=1)
+    cfg = MotionConfig(ratio=40.0)
+    ds = tdata.PairDataset([seq], gaps=(1,), seed=3, train=True, motion=cfg)
+    assert ds.num_motion == 400 and len(ds) == 9 + 400
+    m = _motions(ds)
+    ground = np.linalg.norm(m[:, :2], axis=1)
+    assert ground.max() <= 10.0 and ground.max() > 9.5 and np.abs(m[:, 2]).max() <= 0.5
+    assert np.abs(m[:, 3]).max() <= 45.0 + 1e-6 and np.abs(m[:, 3]).max() > 40.0
+    assert np.abs(m[:, 4:]).max() <= 5.0 + 1e-6 and np.abs(m[:, 4:]).max() > 4.5
+    # not centred on zero motion: mostly forward, spread in length (not concentrated at 0)
+    assert np.mean(m[:, 0] > 0) > 0.8 and m[:, 0].mean() > 3.0
+    assert np.histogram(ground, bins=5, range=(0, 10))[0].min() > 50
+    assert np.mean(np.abs(m[:, 3]) > 20) > 0.4  # large turns are common, not a zero-yaw peak
+
+
+def test_synthetic_motions_are_seeded_and_validation_is_fixed_and_two_samplings():
+    rng = np.random.default_rng(8)
+    pts = rng.normal(size=(4, 2, 32, 3)).astype(np.float32)
+    seq = tdata.CachedSequence("v", pts, np.zeros((4, 2, 32, 2), np.float32), synthetic_poses(4), np.zeros(4))
+    cfg = MotionConfig(ratio=5.0)
+    a, b = (tdata.PairDataset([seq], seed=11, motion=cfg) for _ in range(2))
+    other = tdata.PairDataset([seq], seed=12, motion=cfg)
+    assert np.array_equal(_motions(a, 2, False), _motions(b, 2, False))
+    assert not np.array_equal(_motions(a, 1, False), _motions(other, 1, False))
+    val = tdata.PairDataset([seq], seed=11, motion=cfg, train=False)
+    first = len(val.pairs)
+    again = tdata.PairDataset([seq], seed=11, motion=cfg, train=False)
+    assert len(val) == first + 20 and np.array_equal(_motions(val, 1, False), _motions(again, 1, False))
+    source = val.source_of_items()
+    for i in range(first, len(val)):
+        ref = val[i]["ref_points"].numpy()
+        frame = next(f for f in range(4) if np.allclose(ref, pts[f, 0]))  # validation: the clean variant 0
+        assert source[i] == 0 and not np.allclose(val[i]["src_points"].numpy(), pts[frame, 0])
 
 
 # ---------------------------------------------------------------- sampler

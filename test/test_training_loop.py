@@ -226,3 +226,66 @@ def test_init_starts_a_new_run_from_weights_at_another_n(data_root, tmp_path):
     raw["model"]["d_model"] = 96
     with pytest.raises(UserError, match="differs from this config's in .*feature_dim"):
         train(config_from_dict(raw), RunOptions(out=tmp_path / "bad", init=ckpt, device="cpu", progress=False))
+
+
+SHIPPED = Path(__file__).resolve().parents[1] / "pointdifformer_ros" / "models" / "pointdifformer.pt2"
+
+
+def test_init_from_the_shipped_model_loads_its_exact_weights(data_root, tmp_path):
+    from pointdifformer_ros.model.artifact import load_artifact
+    from pointdifformer_ros.model.config import ModelConfig
+    from pointdifformer_ros.model.export import example_inputs
+    from pointdifformer_ros.model.pointdifformer import PointDifformer
+    from pointdifformer_ros.training.train import load_init_weights
+
+    init = load_init_weights(SHIPPED)
+    assert init["loss"] is None
+    model = PointDifformer(ModelConfig.from_dict(init["config"]))
+    model.load_state_dict(init["model"])  # strict: every weight and BatchNorm statistic
+    model.eval()
+    artifact = load_artifact(SHIPPED, precision="float32")
+    pts, hks = example_inputs(model, artifact.metadata["num_points"], seed=3)
+    with torch.no_grad():
+        ours, theirs = model.encode(pts, hks), artifact.encode(pts, hks)
+    for a, b in zip(ours, theirs):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    # a run at another N starts from them (the default architecture is the shipped one's)
+    raw = _config(data_root, tmp_path / "cache", max_steps=1, lr=1e-12)
+    raw["model"] = {"preset": "default"}
+    run = train(config_from_dict(raw), RunOptions(out=tmp_path / "warm", init=SHIPPED, device="cpu", progress=False))
+    assert run.step == 1 and run.module.model.config.num_points == 128
+    key = next(k for k in init["model"] if k.endswith(".weight"))
+    torch.testing.assert_close(run.module.model.state_dict()[key], init["model"][key], rtol=0, atol=1e-8)
+
+
+def test_bf16_autocast_runs_on_cpu_and_resumes_exactly(data_root, tmp_path):
+    full = _run(data_root, tmp_path, "amp_full", steps=6, checkpoint_every=3, amp="bf16")
+    plain = _run(data_root, tmp_path, "fp32", steps=3)
+    assert all(np.isfinite(full.losses)) and full.losses[:3] != plain.losses  # autocast is on
+    assert full.module.model.attention_dtype is torch.bfloat16
+    part = _run(data_root, tmp_path, "amp_part", steps=6, stop_after=3, amp="bf16")
+    resumed = _run(data_root, tmp_path, "amp_part", steps=6, amp="bf16",
+                   resume=tmp_path / "amp_part" / "checkpoints" / "last.pt")
+    assert part.losses + resumed.losses == full.losses
+    pf, pr = _params(full.module), _params(resumed.module)
+    assert all(torch.equal(pf[k], pr[k]) for k in pf)
+
+
+def test_global_distribution_resumes_exactly_and_validates_bias_per_motion(data_root, tmp_path):
+    def run(name, **kw):
+        raw = _config(data_root, tmp_path / "cache", max_steps=6, checkpoint_every=3)
+        raw["data"].update({"gaps": [1, 2, 3], "reverse_prob": 0.0, "pair_yaw_prob": 0.0, "single_scan": {},
+                            "motion": {"ratio": 1.0}, "max_pair_translation": 10.0, "val_gaps": [1, 3],
+                            "val_motion_ratio": 1.0})
+        raw["train"]["select"] = "basin"
+        return train(config_from_dict(raw), RunOptions(out=tmp_path / name, device="cpu", progress=False, **kw))
+
+    full = run("g_full")
+    part = run("g_part", stop_after=3)
+    resumed = run("g_part", resume=tmp_path / "g_part" / "checkpoints" / "last.pt")
+    assert part.losses + resumed.losses == full.losses
+    val = full.val
+    assert val["pairs"] == 3 + 1 + 4  # gaps 1 and 3 of 4 scans + one synthetic motion per scan
+    bins = val["tx_bias_by_motion_cm"]
+    assert sum(b["pairs"] for b in bins.values()) == val["pairs"]
+    assert 0.0 <= val["rr_5deg_1m"] <= 1.0 and val["tx_bias_cm"] is not None

@@ -10,6 +10,7 @@ Layout (every section optional except ``data.train``)::
       variants: 4               # precomputed (augmented) samplings per scan
       gaps: [1, 2, 3]           # frame gaps of scan pairs
       single_scan: {ratio: 0.25, ...}
+      motion: {ratio: 1.0, max_translation: 10.0, ...}   # synthetic relative motions (MotionConfig)
       train: [SOURCE, ...]
       val: [SOURCE, ...]
     augment: {noise: {...}, crop: {...}, dropout: {...}, rain: {...}}
@@ -76,6 +77,25 @@ class SingleScanConfig:
 
 
 @dataclass(frozen=True)
+class MotionConfig:
+    """Synthetic relative motions of a global registrar: one scan paired with another sampling of itself,
+    moved by a random motion that is not centred on zero (vehicles mostly move forward).
+
+    Ground-plane translation: length U[0, max_translation], heading within ±forward_cone_deg of +x with
+    probability forward_prob, else any heading; z U[-z, z]; yaw U[-yaw_deg, yaw_deg]; roll and pitch
+    U[-roll_pitch_deg, roll_pitch_deg].
+    """
+
+    ratio: float = 0.0  # pairs per scan (training); validation: data.val_motion_ratio
+    max_translation: float = 10.0
+    z: float = 0.5
+    yaw_deg: float = 45.0
+    roll_pitch_deg: float = 5.0
+    forward_prob: float = 0.8
+    forward_cone_deg: float = 30.0
+
+
+@dataclass(frozen=True)
 class DataConfig:
     train: tuple[SourceSpec, ...]
     val: tuple[SourceSpec, ...] = ()
@@ -98,6 +118,14 @@ class DataConfig:
     src_offset_prob: float = 0.0
     src_offset: tuple[float, float, float] = (2.0, 2.0, 0.3)
     src_offset_yaw_deg: float = 5.0
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    # Scan pairs (i, i + gap) whose true translation is longer than this are left out (null: none),
+    # e.g. gaps up to 15 on a highway would otherwise reach 40 m.
+    max_pair_translation: float | None = None
+    # Validation pairs: these frame gaps (clean variant 0), plus val_motion_ratio synthetic-motion pairs
+    # per scan (clean samplings 0 and 1 of one scan, fixed motions drawn from data.motion).
+    val_gaps: tuple[int, ...] = (1,)
+    val_motion_ratio: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -163,6 +191,8 @@ class OptimConfig:
     val_max_pairs: int | None = None
     keep_epoch_checkpoints: bool = True
     tf32: bool = True  # CUDA only
+    amp: str = "off"  # "bf16": forward and loss under bfloat16 autocast (CUDA or CPU); weights stay float32
+    select: str = "rmse"  # best.pt by "rmse" (val_score) or "basin" (share of pairs within 1 m and 5 deg)
 
 
 @dataclass(frozen=True)
@@ -375,13 +405,22 @@ def _validate(cfg: TrainConfig, source: str) -> None:
         raise _fail(f"{source}: data.variants", "must be >= 1")
     if not d.gaps or any(g < 1 for g in d.gaps):
         raise _fail(f"{source}: data.gaps", "must be a non-empty list of frame gaps >= 1")
-    if d.single_scan.ratio < 0:
-        raise _fail(f"{source}: data.single_scan.ratio", "must be >= 0")
+    if not d.val_gaps or any(g < 1 for g in d.val_gaps):
+        raise _fail(f"{source}: data.val_gaps", "must be a non-empty list of frame gaps >= 1")
+    for name, value in (("single_scan.ratio", d.single_scan.ratio), ("motion.ratio", d.motion.ratio),
+                        ("val_motion_ratio", d.val_motion_ratio)):
+        if value < 0:
+            raise _fail(f"{source}: data.{name}", "must be >= 0")
+    m = d.motion
+    if min(m.max_translation, m.z, m.yaw_deg, m.roll_pitch_deg) < 0 or not 0 <= m.forward_cone_deg <= 180:
+        raise _fail(f"{source}: data.motion", "ranges must be >= 0 and forward_cone_deg in [0, 180]")
+    _positive(d.max_pair_translation, f"{source}: data.max_pair_translation")
     if any(a < 0 for a in d.src_offset) or d.src_offset_yaw_deg < 0:
         raise _fail(f"{source}: data.src_offset", "offsets must be >= 0")
-    for name in ("reverse_prob", "pair_yaw_prob", "src_offset_prob"):
-        if not 0.0 <= getattr(d, name) <= 1.0:
-            raise _fail(f"{source}: data.{name}", f"must be in [0, 1], got {getattr(d, name)}")
+    for name, value in (("reverse_prob", d.reverse_prob), ("pair_yaw_prob", d.pair_yaw_prob),
+                        ("src_offset_prob", d.src_offset_prob), ("motion.forward_prob", m.forward_prob)):
+        if not 0.0 <= value <= 1.0:
+            raise _fail(f"{source}: data.{name}", f"must be in [0, 1], got {value}")
     if not 0.0 <= d.pair_yaw_deg <= 180.0:
         raise _fail(f"{source}: data.pair_yaw_deg", f"must be in [0, 180], got {d.pair_yaw_deg}")
     if d.cache_workers < 1:
@@ -405,6 +444,10 @@ def _validate(cfg: TrainConfig, source: str) -> None:
     _positive(t.val_every, f"{source}: train.val_every", allow_zero=True)
     _positive(t.val_batch_size, f"{source}: train.val_batch_size")
     _positive(t.val_max_pairs, f"{source}: train.val_max_pairs")
+    if t.amp not in ("off", "bf16"):
+        raise _fail(f"{source}: train.amp", f"must be off or bf16, got {t.amp!r}")
+    if t.select not in ("rmse", "basin"):
+        raise _fail(f"{source}: train.select", f"must be rmse or basin, got {t.select!r}")
     if t.schedule.name not in ("constant", "cosine", "step"):
         raise _fail(f"{source}: train.schedule.name", f"must be constant, cosine or step, got {t.schedule.name!r}")
     _positive(t.schedule.warmup_steps, f"{source}: train.schedule.warmup_steps", allow_zero=True)
@@ -433,6 +476,7 @@ def config_from_dict(raw: Any, source: str = "config", base: Path | None = None)
             "train": lambda v, w: _sources(v, w, base),
             "val": lambda v, w: _sources(v, w, base),
             "single_scan": lambda v, w: _build(SingleScanConfig, v, w),
+            "motion": lambda v, w: _build(MotionConfig, v, w),
             "cache_dir": lambda v, w: None if v is None else str((base / str(v)).resolve()),
         })
 

@@ -38,7 +38,7 @@ from pointdifformer_ros.atomic import atomic_write
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.geometry import invert
 from pointdifformer_ros.training.augment import augment_scan
-from pointdifformer_ros.training.config import AugmentConfig, SingleScanConfig, SourceSpec
+from pointdifformer_ros.training.config import AugmentConfig, MotionConfig, SingleScanConfig, SourceSpec
 
 CACHE_FORMAT = 2
 
@@ -286,10 +286,25 @@ def random_transform(rng: np.random.Generator, cfg: SingleScanConfig) -> tuple[n
     return r, t
 
 
+def synthetic_motion(rng: np.random.Generator, cfg: MotionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A relative motion (R, t) of a global registrar's training distribution (see MotionConfig)."""
+    length = rng.uniform(0.0, cfg.max_translation)
+    forward = rng.random() < cfg.forward_prob
+    heading = np.deg2rad(rng.uniform(-cfg.forward_cone_deg, cfg.forward_cone_deg) if forward else rng.uniform(-180, 180))
+    t = np.array([length * np.cos(heading), length * np.sin(heading), rng.uniform(-cfg.z, cfg.z)])
+    yaw = rng.uniform(-cfg.yaw_deg, cfg.yaw_deg)
+    pitch, roll = rng.uniform(-cfg.roll_pitch_deg, cfg.roll_pitch_deg, 2)
+    return Rotation.from_euler("ZYX", [yaw, pitch, roll], degrees=True).as_matrix(), t
+
+
 class PairDataset(Dataset):
     """Scan pairs from cached sequences. Item ``k`` of the sampler encodes (epoch, index).
 
-    ``train=False`` gives the fixed validation pairs: consecutive scans, clean variant 0.
+    Items: scan pairs over ``gaps`` (without those moving more than ``max_translation`` metres), then
+    ``single_scan.ratio`` paper single-scan pairs per scan, then ``motion.ratio`` synthetic-motion pairs
+    per scan (:func:`synthetic_motion`); both single-scan kinds pair two different samplings of a scan.
+    ``train=False`` gives fixed validation pairs: clean variant 0 (single-scan ones: variants 0 and 1),
+    no single-scan paper pairs, motions drawn with epoch 0.
     ``reverse_prob``, ``pair_yaw_*`` and ``src_offset*``: see DataConfig (training pairs only); an
     augmentation with probability 0 draws no random numbers, so adding one leaves older runs' data as it was.
     """
@@ -298,7 +313,8 @@ class PairDataset(Dataset):
                  single_scan: SingleScanConfig | None = None, seed: int = 0, train: bool = True,
                  max_pairs: int | None = None, reverse_prob: float = 0.0, pair_yaw_prob: float = 0.0,
                  pair_yaw_deg: float = 180.0, src_offset_prob: float = 0.0,
-                 src_offset: tuple[float, float, float] = (2.0, 2.0, 0.3), src_offset_yaw_deg: float = 5.0):
+                 src_offset: tuple[float, float, float] = (2.0, 2.0, 0.3), src_offset_yaw_deg: float = 5.0,
+                 motion: MotionConfig | None = None, max_translation: float | None = None):
         self.sequences = sequences
         self.seed = seed
         self.train = train
@@ -306,12 +322,16 @@ class PairDataset(Dataset):
         self.src_offset_prob, self.src_offset_yaw_deg = src_offset_prob, src_offset_yaw_deg
         self.src_offset = np.asarray(src_offset, dtype=np.float64)
         self.single_scan = single_scan or SingleScanConfig()
+        self.motion = motion or MotionConfig()
         offsets = np.cumsum([0] + [len(s) for s in sequences])
         self._offsets = offsets
         pairs = []
         for si, seq in enumerate(sequences):
             for gap in sorted(set(gaps)):
                 ref = np.arange(len(seq) - gap)
+                if max_translation is not None:
+                    moved = np.linalg.norm(seq.poses[ref + gap, :3, 3] - seq.poses[ref, :3, 3], axis=1)
+                    ref = ref[moved <= max_translation]
                 pairs.append(np.stack([np.full_like(ref, si), ref, ref + gap], axis=1))
         self.pairs = np.concatenate(pairs) if pairs else np.zeros((0, 3), dtype=np.int64)
         if max_pairs is not None and len(self.pairs) > max_pairs:
@@ -319,10 +339,23 @@ class PairDataset(Dataset):
             self.pairs = self.pairs[keep]
         frames = int(offsets[-1])
         self.num_single = int(round(self.single_scan.ratio * frames)) if train else 0
+        self.num_motion = int(round(self.motion.ratio * frames))
         self.variants = sequences[0].points.shape[1] if sequences else 1
 
     def __len__(self) -> int:
-        return len(self.pairs) + self.num_single
+        return len(self.pairs) + self.num_single + self.num_motion
+
+    def _single_scan_frame(self, rng: np.random.Generator) -> tuple[int, int]:
+        """(sequence, frame) of a single-scan pair: the item's first random draw."""
+        frame = int(rng.integers(self._offsets[-1]))
+        si = int(np.searchsorted(self._offsets, frame, side="right") - 1)
+        return si, frame - int(self._offsets[si])
+
+    def source_of_items(self, epoch: int = 0) -> np.ndarray:
+        """(len,) the sequence index of every item of ``epoch``."""
+        single = [self._single_scan_frame(np.random.default_rng((self.seed, epoch, i)))[0]
+                  for i in range(len(self.pairs), len(self))]
+        return np.concatenate([self.pairs[:, 0], np.asarray(single, dtype=self.pairs.dtype)])
 
     def decode(self, key: int) -> tuple[int, int]:
         """(epoch, index) from a sampler key; plain indices are epoch 0."""
@@ -342,13 +375,15 @@ class PairDataset(Dataset):
             src_pts = seq.points[src_i, v_src]
             src_hks = seq.hks[src_i, v_src]
         else:
-            frame = int(rng.integers(self._offsets[-1]))
-            si = int(np.searchsorted(self._offsets, frame, side="right") - 1)
-            seq, ref_i = self.sequences[si], frame - int(self._offsets[si])
+            si, ref_i = self._single_scan_frame(rng)
+            seq = self.sequences[si]
             # two different samplings where there are several, so correspondences are not exact
-            v_ref = int(rng.integers(self.variants))
+            v_ref = int(rng.integers(self.variants)) if self.train else 0
             v_src = (v_ref + 1 + int(rng.integers(self.variants - 1))) % self.variants if self.variants > 1 else 0
-            rotation, translation = random_transform(rng, self.single_scan)
+            if index < len(self.pairs) + self.num_single:
+                rotation, translation = random_transform(rng, self.single_scan)
+            else:
+                rotation, translation = synthetic_motion(rng, self.motion)
             # ref = R src + t  <=>  src = R^T (ref - t)
             src_pts = (np.asarray(seq.points[ref_i, v_src], dtype=np.float64) - translation) @ rotation
             src_hks = seq.hks[ref_i, v_src]

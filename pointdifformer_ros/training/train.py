@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader
 
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.training import ddp
-from pointdifformer_ros.training.config import ScheduleConfig, TrainConfig
+from pointdifformer_ros.training.config import AugmentConfig, ScheduleConfig, TrainConfig
 from pointdifformer_ros.training.data import (
     CachedSequence,
     EpochSampler,
@@ -57,7 +57,7 @@ class RunOptions:
     threads: int | None = None
     progress: bool = True
     prepare_only: bool = False
-    init: Path | None = None  # start from these weights (not a resume: new optimiser, step 0)
+    init: Path | None = None  # start from these weights, a checkpoint or a .pt2 model (not a resume: step 0)
     stop_after: int | None = None  # end the run at this step; the schedule still spans max_steps
 
 
@@ -161,6 +161,15 @@ def lr_at(step: int, total: int, base: float, sched: ScheduleConfig) -> float:
     return base
 
 
+def eta_line(step: int, end: int, first_step: int, elapsed_s: float, loss: float) -> str:
+    """Progress for logs without a bar: step, s/step over this process's steps, ETA and finish time (UTC)."""
+    per_step = elapsed_s / max(step - first_step, 1)
+    left = per_step * (end - step)
+    finish = time.strftime("%H:%M", time.gmtime(time.time() + left))
+    return (f"step {step}/{end} ({100.0 * step / end:.1f} %), loss {loss:.4f}, {per_step:.2f} s/step, "
+            f"ETA {int(left // 3600)}:{int(left % 3600 // 60):02d}:{int(left % 60):02d} (~{finish} UTC)")
+
+
 def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
@@ -200,6 +209,23 @@ def _check_init_config(ckpt: dict[str, Any], mcfg: Any, path: Path) -> None:
         raise UserError(f"--init {path}: the checkpoint's model differs from this config's in {', '.join(diff)}")
 
 
+def load_init_weights(path: Path) -> dict[str, Any]:
+    """Weights to start a run from: a checkpoint, or an exported model (``.pt2``, e.g. the shipped one).
+
+    A ``.pt2`` is validated and loaded by ``model.artifact`` (no unpickling); its encode program holds
+    every network weight and BatchNorm statistic. It carries no loss weights ("loss" None: fresh ones).
+    """
+    if path.suffix != ".pt2":
+        return load_checkpoint(path)
+    from pointdifformer_ros.model.artifact import load_artifact
+
+    artifact = load_artifact(path, precision="float32")
+    prefix = "model."
+    state = {k[len(prefix):]: v.detach().clone() for k, v in artifact.encode.state_dict().items()
+             if k.startswith(prefix)}
+    return {"config": artifact.metadata["config"], "model": state, "loss": None}
+
+
 def load_training_checkpoint(path: Path) -> dict[str, Any]:
     """A checkpoint written by :func:`save_training_checkpoint` (UserError otherwise)."""
     ckpt = load_checkpoint(path)
@@ -217,7 +243,9 @@ def prepare_sequences(cfg: TrainConfig, opts: RunOptions, mcfg: Any, pcfg: Any,
     """Build (rank 0) or wait for (other ranks) the caches of the train and val sources."""
     root = Path(cfg.data.cache_dir) if cfg.data.cache_dir else opts.out / "cache"
     train_proc = ScanProcessor(pcfg, mcfg.hks, cfg.augment, cfg.data.variants, cfg.data.cache_seed)
-    val_proc = dataclasses.replace(train_proc, variants=1)  # validation: the clean seed-0 sampling only
+    # validation: the clean seed-0 sampling, and a clean seed-1 one for synthetic-motion pairs
+    val_proc = dataclasses.replace(train_proc, variants=2 if cfg.data.val_motion_ratio > 0 else 1,
+                                   augment=AugmentConfig())
 
     def build(progress: bool) -> tuple[list[CachedSequence], list[CachedSequence]]:
         root.mkdir(parents=True, exist_ok=True)
@@ -271,7 +299,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
     if opts.resume and opts.init:
         raise UserError("--resume continues a run and --init starts one from weights: give only one")
     resume = load_training_checkpoint(opts.resume) if opts.resume else None
-    init = load_checkpoint(opts.init) if opts.init else None
+    init = load_init_weights(opts.init) if opts.init else None
     error = None
     if info.is_main:
         if resume is None and (ckpt_dir / "last.pt").exists() and not opts.prepare_only:
@@ -297,7 +325,8 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
     ds = PairDataset(train_seqs, gaps=d.gaps, single_scan=d.single_scan, seed=cfg.seed, train=True,
                      reverse_prob=d.reverse_prob, pair_yaw_prob=d.pair_yaw_prob, pair_yaw_deg=d.pair_yaw_deg,
                      src_offset_prob=d.src_offset_prob, src_offset=d.src_offset,
-                     src_offset_yaw_deg=d.src_offset_yaw_deg)
+                     src_offset_yaw_deg=d.src_offset_yaw_deg, motion=d.motion,
+                     max_translation=d.max_pair_translation)
     sampler = EpochSampler(len(ds), t.batch_size, seed=cfg.seed, rank=info.rank, world_size=info.world_size)
     per_epoch = sampler.batches_per_epoch
     if per_epoch == 0:
@@ -312,8 +341,10 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
     val_loader = None
     pair_source = np.zeros(0, dtype=int)
     if val_seqs:
-        vds = PairDataset(val_seqs, gaps=(1,), seed=cfg.seed, train=False, max_pairs=t.val_max_pairs)
-        pair_source = vds.pairs[:, 0]
+        vds = PairDataset(val_seqs, gaps=d.val_gaps, seed=cfg.seed, train=False, max_pairs=t.val_max_pairs,
+                          motion=dataclasses.replace(d.motion, ratio=d.val_motion_ratio),
+                          max_translation=d.max_pair_translation)
+        pair_source = vds.source_of_items()
         vsampler = EpochSampler(len(vds), t.val_batch_size, shuffle=False, rank=info.rank,
                                 world_size=info.world_size, drop_last=False)
         val_loader = DataLoader(IndexedDataset(vds), batch_size=t.val_batch_size, sampler=vsampler,
@@ -326,9 +357,12 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
     state = {"step": 0, "epoch": 0, "batch": 0, "wall_s": 0.0, "best_score": None,
              "data": _data_summary(train_seqs, val_seqs, ds), "device": str(device),
              "hardware": hardware(device), "world_size": info.world_size}
+    if t.amp == "bf16":  # the attention blocks and feature flow, as in the exported bfloat16 programs
+        module.model.attention_dtype = torch.bfloat16
     if init is not None:  # weights only: a new run (fresh optimiser, step 0), e.g. fine-tuning at another N
         module.model.load_state_dict(init["model"])
-        module.loss.load_state_dict(init["loss"])
+        if init["loss"] is not None:
+            module.loss.load_state_dict(init["loss"])
         state["init"] = str(opts.init)
     if resume is not None:
         module.model.load_state_dict(resume["model"])
@@ -361,6 +395,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
     interval: list[dict[str, float]] = []
     interval_start = time.perf_counter()
     run_start = time.perf_counter() - state["wall_s"]
+    loop_start = time.perf_counter()
 
     def checkpoint(name: str, sync: bool = True) -> None:
         """Save on rank 0; with ``sync`` every rank must call it (buffers are averaged first)."""
@@ -382,7 +417,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
                         {"step": state["step"], "epoch": state["epoch"] + 1, **val})
             log.write({"step": state["step"], "epoch": state["epoch"] + 1, "val_loss": val["loss"],
                        "wall_s": time.perf_counter() - run_start, **{f"val_{k}": val.get(k) for k in VAL_KEYS}})
-            score = val_score(val)
+            score = val_score(val, t.select)
             if math.isfinite(score) and (state["best_score"] is None or score < state["best_score"]):
                 state["best_score"] = score
                 checkpoint("best.pt", sync=False)
@@ -428,6 +463,8 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
                                "pairs_per_s": len(interval) * pairs_per_step / max(now - interval_start, 1e-9),
                                "wall_s": now - run_start})
                     interval, interval_start = [], now
+                    if bar is None:
+                        print(eta_line(state["step"], end, first_step, now - loop_start, value), flush=True)
                 if not finite and info.is_main:
                     print(f"step {state['step']}: non-finite gradient norm, update skipped", flush=True)
                 if state["step"] >= end:

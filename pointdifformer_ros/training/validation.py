@@ -14,7 +14,9 @@ from pointdifformer_ros.training.data import PairDataset
 
 # The metrics written to train_log.csv as val_<key> (the per-source ones go to RUN_DIR/val/*.json).
 VAL_KEYS = ("rte_rmse_cm", "rre_rmse_deg", "rte_norm_rmse_cm", "rre_geodesic_rmse_deg",
-            "rte_mae_cm", "rre_mae_deg", "rr_5deg_2m", "rr_1deg_0p3m")
+            "rte_mae_cm", "rre_mae_deg", "rr_5deg_2m", "rr_1deg_0p3m", "rr_5deg_1m", "tx_bias_cm")
+# Bins of the true ground-plane motion per pair (m; at 10 Hz, gap-1 pairs: speed / 10) for the forward bias.
+MOTION_BINS_M = (0.0, 0.5, 1.0, 2.0, 4.0, 7.0, math.inf)
 
 
 @torch.no_grad()
@@ -49,14 +51,36 @@ def validate(module: torch.nn.Module, loader: DataLoader, device: torch.device, 
     order = np.argsort(k, kind="stable")
     k, e, g, lo = k[order], e[order], g[order], lo[order]
     result: dict[str, Any] = {"pairs": int(len(k)), "loss": float(lo.mean()) if len(lo) else None}
-    result.update(pair_metrics(pair_errors(e, g)))
+    result.update(global_metrics(e, g))
+    result["tx_bias_by_motion_cm"] = motion_bias(e, g)
     per_source = {}
     for si, name in enumerate(names):
         sel = pair_source[k] == si
         if sel.any():
-            per_source[name] = {"pairs": int(sel.sum()), **pair_metrics(pair_errors(e[sel], g[sel]))}
+            per_source[name] = {"pairs": int(sel.sum()), **global_metrics(e[sel], g[sel])}
     result["per_source"] = per_source
     return result
+
+
+def global_metrics(est: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
+    """pair_metrics plus the global registrar's: share within the refinement's basin (1 m and 5 deg,
+    ``rr_5deg_1m``) and the signed forward-translation bias ``tx_bias_cm``."""
+    errors = pair_errors(est, gt)
+    out = pair_metrics(errors)
+    out["rr_5deg_1m"] = float(np.mean((errors.rre_deg < 5.0) & (errors.rte_m < 1.0))) if len(errors) else None
+    out["tx_bias_cm"] = float(100.0 * errors.translation_m[:, 0].mean()) if len(errors) else None
+    return out
+
+
+def motion_bias(est: np.ndarray, gt: np.ndarray) -> dict[str, dict[str, Any]]:
+    """Per MOTION_BINS_M bin of true ground-plane motion: pairs and mean signed forward error (cm)."""
+    moved = np.linalg.norm(gt[:, :2, 3], axis=1)
+    err = 100.0 * (est[:, 0, 3] - gt[:, 0, 3])
+    out = {}
+    for lo, hi in zip(MOTION_BINS_M[:-1], MOTION_BINS_M[1:]):
+        sel = (moved >= lo) & (moved < hi)
+        out[f"{lo:g}-{hi:g}m"] = {"pairs": int(sel.sum()), "tx_bias_cm": float(err[sel].mean()) if sel.any() else None}
+    return out
 
 
 class IndexedDataset(torch.utils.data.Dataset):
@@ -72,9 +96,12 @@ class IndexedDataset(torch.utils.data.Dataset):
         return i, self.base[i]
 
 
-def val_score(val: dict[str, Any]) -> float:
-    """Lower is better: translation and rotation RMSE relative to the release bar (20 cm, 0.5°)."""
+def val_score(val: dict[str, Any], select: str = "rmse") -> float:
+    """Lower is better. "rmse": translation and rotation RMSE relative to the release bar (20 cm, 0.5°);
+    "basin": the share of pairs outside the refinement's basin, ties broken by that RMSE score."""
     t, r = val.get("rte_norm_rmse_cm"), val.get("rre_geodesic_rmse_deg")
+    if select == "basin" and val.get("rr_5deg_1m") is not None and t is not None and r is not None:
+        return 1.0 - val["rr_5deg_1m"] + 1e-6 * (t / 20.0 + r / 0.5)
     if t is None or r is None:
         return math.inf
     return t / 20.0 + r / 0.5
