@@ -2,6 +2,7 @@
 
     pointdifformer train --config config/train_release.yaml --out runs/release
     pointdifformer train --config ... --out runs/release --resume runs/release/checkpoints/last.pt --steps 20000
+    pointdifformer train --config config/train_global.yaml --out RUN --init pointdifformer_ros/models/pointdifformer.pt2
     torchrun --nproc_per_node 2 -m pointdifformer_ros.cli train --config ... --out runs/ddp
 """
 from __future__ import annotations
@@ -39,7 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, type=Path, help="training YAML (see config/train_release.yaml)")
     parser.add_argument("--out", required=True, type=Path, help="run directory: checkpoints, logs, cache")
     parser.add_argument("--resume", type=Path, help="continue from this checkpoint (model, optimiser, step, RNG)")
-    parser.add_argument("--init", type=Path, help="start a new run from these weights (num_points may differ)")
+    parser.add_argument("--init", type=Path,
+                        help="start a new run from these weights: a checkpoint or a .pt2 model such as the "
+                             "shipped one (num_points may differ)")
     parser.add_argument("--steps", type=_positive_int, help="override train.max_steps (the schedule's length)")
     parser.add_argument("--stop-after", type=_positive_int,
                         help="end the run at this step without shortening the schedule (--resume continues it)")

@@ -12,7 +12,8 @@ Run directory layout (only rank 0 writes)::
 
 Reproducibility: the model is initialised from ``seed``; the data a step sees depends only on
 (seed, epoch, index) (see ``data.py``); the global torch RNG state travels in the checkpoint, so
-a resumed run continues exactly as the uninterrupted one would.
+a resumed run continues exactly as the uninterrupted one would. Without a progress bar
+(``--no-progress``, e.g. a run in the background) every logged step prints its s/step and ETA.
 """
 from __future__ import annotations
 
