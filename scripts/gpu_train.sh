@@ -2,7 +2,8 @@
 # One-command GPU run of config/train_global.yaml (about 10 minutes on one H100-class GPU), warm-started
 # from the shipped model, bf16 autocast (train.amp=bf16: the attention blocks and feature flow, as in the
 # exported bfloat16 programs), then exported:
-#   scripts/gpu_train.sh [RUN_DIR]          # default runs/gpu_global; env: PY, BATCH, TRAIN_S, WORKERS
+#   scripts/gpu_train.sh [RUN_DIR]          # default runs/gpu_global; env: PY, BATCH, TRAIN_S, WORKERS,
+#                                           # CONFIG, DEVICE (cpu: a dry run of the plumbing on a tiny config)
 # 1. builds the data cache on every core, 2. times 40 steps, 3. sizes max_steps to TRAIN_S seconds of
 # training at the measured speed (the cosine schedule then ends on time), 4. trains with a checkpoint and
 # a validation every fifth of the run, 5. exports RUN_DIR/checkpoints/best.pt to RUN_DIR/global.pt2.
@@ -14,15 +15,17 @@ RUN=${1:-runs/gpu_global}
 BATCH=${BATCH:-8}
 TRAIN_S=${TRAIN_S:-420}
 WORKERS=${WORKERS:-$(nproc)}
+CONFIG=${CONFIG:-config/train_global.yaml}
+DEVICE=${DEVICE:-cuda}
 INIT=pointdifformer_ros/models/pointdifformer.pt2
 
 train() {
-  "$PY" -m pointdifformer_ros.cli train --config config/train_global.yaml --device cuda --no-progress \
+  "$PY" -m pointdifformer_ros.cli train --config "$CONFIG" --device "$DEVICE" --no-progress \
     --cache "$RUN/cache" --batch-size "$BATCH" --workers 4 --set train.amp=bf16 \
     --set data.cache_workers="$WORKERS" "$@"
 }
 
-"$PY" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'no CUDA device')"
+[ "$DEVICE" = cpu ] || "$PY" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'no CUDA device')"
 train --out "$RUN/prepare" --prepare-only
 rm -rf "$RUN/timing"
 train --out "$RUN/timing" --init "$INIT" --steps 100000 --stop-after 40 --set train.log_every=10 \
