@@ -193,7 +193,7 @@ def test_validation_pairs_use_the_clean_variant_and_max_pairs():
         np.testing.assert_array_equal(ds[i]["ref_points"].numpy(), pts[ref_i, 0])
 
 
-# ---------------------------------------------------------------- the global registrar's distribution (config/train_global.yaml)
+# ---------------------------------------------------------------- the global registrar's pairs (train_global.yaml)
 
 
 def test_gap_pairs_cover_gaps_1_to_15_and_drop_those_moving_too_far():

@@ -235,7 +235,8 @@ class Simulator:
             dynamic[idx] = True
 
     def _sensor_model(self, dist: np.ndarray, dirs: np.ndarray, normals: np.ndarray, refl: np.ndarray,
-                      ring: np.ndarray, body: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      ring: np.ndarray, body: np.ndarray,
+                      rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Detection, dropout, range noise and intensity -> (kept mask, measured range, intensity)."""
         sensor = self.sensor
         in_range = (dist >= sensor.min_range) & (dist <= sensor.max_range)

@@ -290,7 +290,8 @@ def synthetic_motion(rng: np.random.Generator, cfg: MotionConfig) -> tuple[np.nd
     """A relative motion (R, t) of a global registrar's training distribution (see MotionConfig)."""
     length = rng.uniform(0.0, cfg.max_translation)
     forward = rng.random() < cfg.forward_prob
-    heading = np.deg2rad(rng.uniform(-cfg.forward_cone_deg, cfg.forward_cone_deg) if forward else rng.uniform(-180, 180))
+    cone = cfg.forward_cone_deg if forward else 180.0
+    heading = np.deg2rad(rng.uniform(-cone, cone))
     t = np.array([length * np.cos(heading), length * np.sin(heading), rng.uniform(-cfg.z, cfg.z)])
     yaw = rng.uniform(-cfg.yaw_deg, cfg.yaw_deg)
     pitch, roll = rng.uniform(-cfg.roll_pitch_deg, cfg.roll_pitch_deg, 2)
