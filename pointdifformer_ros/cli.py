@@ -21,7 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "play": ("pointdifformer_ros.ros.play", "publish a bag's PointCloud2 scans (and ground truth, /clock) over ROS 2"),
     "train": ("pointdifformer_ros.training.cli", "train PointDifformer on simulated or recorded sequences"),
     "export": ("pointdifformer_ros.model.export", "export a training checkpoint to a self-contained model artifact"),
-    "bench": ("pointdifformer_ros.model.bench", "measure per-scan model latency by stage"),
+    "bench": ("pointdifformer_ros.evaluation.bench", "measure per-scan model latency by stage"),
 }
 
 

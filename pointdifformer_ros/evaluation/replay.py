@@ -352,15 +352,8 @@ def _method_names(args: argparse.Namespace) -> list[str]:
 
 
 def model_preprocess(registrar: object) -> PreprocessConfig:
-    """The preprocessing a model artifact expects: its metadata's ``preprocess`` (or the training
-    run's), with ``num_points`` forced to the N the artifact is specialised to."""
-    meta = getattr(registrar, "metadata", None) or {}
-    raw = meta.get("preprocess") or (meta.get("training") or {}).get("preprocess") or {}
-    names = {f.name for f in dataclasses.fields(PreprocessConfig)}
-    kwargs = {k: v for k, v in raw.items() if k in names} if isinstance(raw, dict) else {}
-    if getattr(registrar, "num_points", None):
-        kwargs["num_points"] = int(registrar.num_points)  # type: ignore[attr-defined]
-    return PreprocessConfig(**kwargs)
+    """The preprocessing a model expects (its artifact's metadata), else the defaults."""
+    return getattr(registrar, "preprocess", None) or PreprocessConfig()
 
 
 def _load_model(args: argparse.Namespace, cpu_threads: int | None = None

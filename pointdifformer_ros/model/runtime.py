@@ -5,6 +5,7 @@ imported. Each scan is encoded once (HKS + encode program) and the result cached
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +18,18 @@ from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.model.artifact import load_artifact
 from pointdifformer_ros.model.config import HKSConfig
 from pointdifformer_ros.model.hks import heat_kernel_signature
+from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.registration import Registration
+
+
+def preprocess_from_metadata(metadata: dict[str, Any]) -> PreprocessConfig:
+    """The preprocessing an artifact expects: its metadata's ``preprocess`` (or the training run's),
+    with ``num_points`` the N the artifact is specialised to. The model owns its preprocessing."""
+    raw = metadata.get("preprocess") or (metadata.get("training") or {}).get("preprocess") or {}
+    names = {f.name for f in dataclasses.fields(PreprocessConfig)}
+    kwargs = {k: v for k, v in raw.items() if k in names} if isinstance(raw, dict) else {}
+    kwargs["num_points"] = int(metadata["num_points"])
+    return PreprocessConfig(**kwargs)
 
 
 def shipped_model_path() -> Path:
@@ -54,6 +66,7 @@ class ModelRegistrar:
         self.precision = artifact.precision
         self.metadata: dict[str, Any] = artifact.metadata
         self.num_points: int = int(self.metadata["num_points"])
+        self.preprocess: PreprocessConfig = preprocess_from_metadata(self.metadata)
         self.hks_config = HKSConfig(**self.metadata["config"]["hks"])
         self._encode = artifact.encode
         self._register = artifact.register

@@ -1,6 +1,6 @@
 """Do simulated scans register like real ones? KISS-ICP over a sequence, KITTI-devkit drift vs ground truth.
 
-``python -m pointdifformer_ros.simulator.drift DIR`` reads a written sequence (KITTI layout or
+``python -m pointdifformer_ros.evaluation.drift DIR`` reads a written sequence (KITTI layout or
 bag) through the dataset readers; ``--simulate`` runs the simulator in memory instead. The
 devkit segment lengths are 100..800 m; lengths longer than the sequence's path are dropped,
 and when the path is shorter than 100 m the lengths become 25 / 50 / 75 m (printed).
@@ -82,7 +82,7 @@ def drift(est: np.ndarray, gt: np.ndarray) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pointdifformer_ros.simulator.drift", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m pointdifformer_ros.evaluation.drift", description=__doc__.split("\n")[0])
     parser.add_argument("input", nargs="?", help="written sequence (KITTI root or bag); omit with --simulate")
     parser.add_argument("--simulate", action="store_true", help="simulate in memory instead of reading INPUT")
     parser.add_argument("--preset", default="urban")

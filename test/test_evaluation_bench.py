@@ -6,7 +6,7 @@ import json
 import torch
 
 from pointdifformer_ros.cli import main as cli_main
-from pointdifformer_ros.model.bench import synthetic_raw_scan
+from pointdifformer_ros.evaluation.bench import synthetic_raw_scan
 from pointdifformer_ros.model.config import ModelConfig
 from pointdifformer_ros.model.export import export_model
 from pointdifformer_ros.model.pointdifformer import PointDifformer

@@ -115,6 +115,8 @@ def measure(job: dict[str, Any]) -> dict[str, Any]:
     if device == "cuda":
         result["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
     result["split_ms"] = eager_split(registrar.metadata["config"], n, device, job["repeats"], result["precision"])
+    if job.get("pipeline"):
+        result.update(measure_pipeline(registrar, raws, job["warmup"]))
     if job.get("hks"):
         from pointdifformer_ros.model.config import HKSConfig
         from pointdifformer_ros.model.hks import compare_methods
@@ -183,6 +185,42 @@ def _random_artifact(config: dict[str, Any] | None, n: int, out_dir: Path) -> Pa
                         weights="random (seeded; latency does not depend on weight values)")
 
 
+def measure_pipeline(registrar: Any, raws: list[np.ndarray], warmup: int) -> dict[str, Any]:
+    """The whole default odometry pipeline (model + map refinement, one torch thread beside it) and
+    KISS-ICP's own loop on the same scans (10 Hz stamps): per-scan wall time and the pipeline's stages."""
+    import torch
+
+    from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
+    from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        pipeline = OdometryPipeline(registrar, PipelineConfig(max_time_gap=0.0, reset_on_backwards=False,
+                                                              preprocess=registrar.preprocess))
+        totals, stages = [], []
+        for i, raw in enumerate(raws):
+            t0 = time.perf_counter()
+            step = pipeline.process(0.1 * i, raw)
+            if i > warmup:
+                totals.append((time.perf_counter() - t0) * 1e3)
+                stages.append(step.timings_ms)
+        pipeline.close()
+    finally:
+        torch.set_num_threads(threads)
+    kiss, kiss_ms = ScanToMapOdometry("kiss-icp"), []
+    for i, raw in enumerate(raws):
+        t0 = time.perf_counter()
+        kiss.step(raw)
+        if i > warmup:
+            kiss_ms.append((time.perf_counter() - t0) * 1e3)
+    keys = sorted({k for row in stages for k in row})
+    return {"pipeline_ms_per_scan": statistics.median(totals),
+            "pipeline_stages_ms": {k: statistics.median(row.get(k, 0.0) for row in stages) for k in keys},
+            "pipeline_candidates": dict(pipeline.stats.candidates),
+            "kiss_icp_ms_per_scan": statistics.median(kiss_ms)}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help='print {"cpu": {"1024": {"ms_per_scan": ...}}}')
     parser.add_argument("--model", type=Path, default=None,
@@ -197,6 +235,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="programs to run (auto: bfloat16 attention if the CPU has bf16 units and the model has them)")
     parser.add_argument("--scans", default=None, help="directory of KITTI .bin scans (default: synthetic scans)")
     parser.add_argument("--hks", action="store_true", help="also compare HKS eigen-solver routes (ms, error)")
+    parser.add_argument("--pipeline", action="store_true",
+                        help="also time the whole default pipeline (model + map refinement) by stage, beside "
+                             "KISS-ICP on the same scans (use --scans with real scans: the synthetic ones are a corridor)")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
 
 
@@ -230,7 +271,7 @@ def run(args: argparse.Namespace) -> int:
             for device in devices:
                 job = {"model": str(path), "device": device, "num_points": n, "threads": args.threads,
                        "repeats": args.repeats, "warmup": args.warmup, "weights": weights, "scans": args.scans,
-                       "hks": args.hks, "precision": args.precision}
+                       "hks": args.hks, "precision": args.precision, "pipeline": args.pipeline}
                 res = _spawn(job)
                 results.setdefault(device, {})[str(n)] = res
                 if not args.json:
@@ -263,6 +304,11 @@ def _print_row(device: str, n: int, r: dict[str, Any]) -> None:
     if "peak_cuda_mb" in r:
         mem += f", peak CUDA {r['peak_cuda_mb']:.0f} MB"
     print(f"  {mem}; precision {r['precision']}; weights {r['weights']}")
+    if "pipeline_ms_per_scan" in r:
+        stages = "  ".join(f"{k} {v:.1f}" for k, v in r["pipeline_stages_ms"].items())
+        ratio = r["pipeline_ms_per_scan"] / r["kiss_icp_ms_per_scan"]
+        print(f"  pipeline (model + map refinement): {r['pipeline_ms_per_scan']:.1f} ms/scan = {ratio:.2f} x KISS-ICP's "
+              f"{r['kiss_icp_ms_per_scan']:.1f} ms; stages (ms, model ones on their thread): {stages}")
     for route, row in r.get("hks_methods", {}).items():
         err = f", max rel err vs full dense {row['max_rel_err']:.1e}" if "max_rel_err" in row else ""
         print(f"  hks {route}: {row['ms']:.1f} ms{err}")
