@@ -41,7 +41,9 @@ class RefinementConfig:
     initial_threshold: float = 2.0  # KISS-ICP's adaptive threshold before any motion is seen
     min_motion_threshold: float = 0.1
     coarse_voxel_size: float = 0.5  # small_gicp cloud (also KISS-ICP's frame_downsample grid)
-    coarse_gates: tuple[float, ...] = (3.0, 1.0)  # GICP gates of the coarse steps (m): wide, then tight
+    # GICP gates of the coarse steps (m). One 1.5 m step: (3.0, 1.0) failed 1 pair of the held-out
+    # drive with --drop-frames 10 and 1 with --knocks 22.5,2.5,0.5 --drop-frames 5, where (1.5,) failed none
+    coarse_gates: tuple[float, ...] = (1.5,)
     coarse_iterations: int = 30
     num_neighbors: int = 20
     fit_distance: float = 0.25  # tight inlier gate of the fit score
