@@ -69,18 +69,23 @@ def test_convert_kitti_round_trip(kitti_root, tmp_path, capsys, storage):
 
 
 def test_existing_output_is_refused_and_kept(kitti_root, tmp_path, capsys):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "keep").write_text("mine")
+    for extra in ([], ["--overwrite"]):  # a folder the tools did not write survives --overwrite too
+        rc = cli.main(["convert", "kitti", str(kitti_root), "--limit", "1", "--out", str(mine), "--no-progress",
+                       *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1, err
+        assert ("--overwrite" in err) and ((".pointdifformer_output" in err) == bool(extra)), err
+        assert (mine / "keep").read_text() == "mine"
     out = tmp_path / "k.mcap"
-    out.mkdir()
-    (out / "keep").write_text("mine")
-    rc = cli.main(["convert", "kitti", str(kitti_root), "--limit", "1", "--out", str(out), "--no-progress"])
-    err = capsys.readouterr().err
-    assert rc == 2 and err.count("\n") == 1 and "k.mcap exists (use --overwrite" in err
-    assert (out / "keep").read_text() == "mine"
-    rc = cli.main(["convert", "kitti", str(kitti_root), "--limit", "2", "--start", "3", "--out", str(out),
-                   "--overwrite", "--no-progress"])
-    assert rc == 0 and not (out / "keep").exists()
+    for start in (0, 3):  # the tools' own output is replaced with --overwrite
+        rc = cli.main(["convert", "kitti", str(kitti_root), "--limit", "2", "--start", str(start), "--out", str(out),
+                       "--overwrite", "--no-progress"])
+        assert rc == 0
     assert [f.stamp for f in BagSequence(out)] == [f.stamp for f in KittiSequence(kitti_root, start=3, limit=2)]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["k.mcap"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["k.mcap", "mine"]
 
 
 # --------------------------------------------------------------------------- writing test bags

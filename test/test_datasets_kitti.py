@@ -88,7 +88,7 @@ def test_failed_write_leaves_nothing(tmp_path):
 
     with pytest.raises(RuntimeError):
         kitti.write_kitti_sequence(tmp_path / "out", broken())
-    assert list((tmp_path / "out").iterdir()) == []
+    assert list(tmp_path.iterdir()) == []  # not even the root folder it made
 
 
 @pytest.fixture

@@ -212,13 +212,19 @@ def test_error_unknown_topic(tmp_path, capsys):
 
 def test_error_existing_output_and_bad_options(kitti_root, tmp_path, capsys):
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "keep.txt").write_text("x")
+    assert replay([kitti_root, "--no-model", "--baseline", "icp", "--out", out]) == 0
+    (out / "stale.txt").write_text("x")
     assert replay([kitti_root, "--no-model", "--baseline", "icp", "--out", out]) == 2
     assert "--overwrite" in _one_line_error(capsys)
-    assert (out / "keep.txt").exists()
+    assert (out / "stale.txt").exists()
     assert replay([kitti_root, "--no-model", "--baseline", "icp", "--out", out, "--overwrite"]) == 0
-    assert not (out / "keep.txt").exists() and (out / "metrics.json").exists()
+    assert not (out / "stale.txt").exists() and (out / "metrics.json").exists()
+    mine = tmp_path / "mine"  # a folder replay did not write is never replaced
+    mine.mkdir()
+    (mine / "keep.txt").write_text("x")
+    assert replay([kitti_root, "--no-model", "--baseline", "icp", "--out", mine, "--overwrite"]) == 2
+    assert "was not written by pointdifformer" in _one_line_error(capsys)
+    assert [p.name for p in mine.iterdir()] == ["keep.txt"]
     assert replay([kitti_root, "--no-model"]) == 2
     assert "nothing to run" in _one_line_error(capsys)
     assert replay([tmp_path / "missing", "--no-model", "--baseline", "icp"]) == 2

@@ -7,7 +7,8 @@ from typing import Iterator
 
 from pointdifformer_ros.datasets import detect_kind, open_sequence
 from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC, LIDAR_FRAME, POINTS_TOPIC, WORLD_FRAME, Frame
-from pointdifformer_ros.datasets.writers import STORAGES, check_output, write_bag
+from pointdifformer_ros.atomic import check_output_dir
+from pointdifformer_ros.datasets.writers import STORAGES, write_bag
 from pointdifformer_ros.errors import UserError
 
 _TOPICS = (f"The bag holds sensor_msgs/msg/PointCloud2 scans on {POINTS_TOPIC} (frame_id '{LIDAR_FRAME}'; "
@@ -56,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    check_output(args.out, args.overwrite)
+    check_output_dir(args.out, args.overwrite)
     kind = detect_kind(args.input)
     if kind not in _KINDS[args.kind]:
         raise UserError(f"{args.input} is a {kind.split('-')[0]} input, not {args.kind}")

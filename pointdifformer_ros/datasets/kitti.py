@@ -8,15 +8,13 @@ which makes the yielded poses exactly rigid and lets them survive a quaternion r
 from __future__ import annotations
 
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
 from pointdifformer_ros.datasets.base import Frame
-from pointdifformer_ros.atomic import atomic_write_text
+from pointdifformer_ros.atomic import atomic_write_text, check_output_dir, staged_directory
 from pointdifformer_ros.datasets.poses import kitti_poses_text, read_kitti_poses
 from pointdifformer_ros.errors import UserError
 
@@ -172,6 +170,19 @@ def slice_range(total: int, start: int, limit: int | None, what: str) -> tuple[i
 _IDENTITY_TR = "Tr: 1.0 0.0 0.0 0.0 0.0 1.0 0.0 0.0 0.0 0.0 1.0 0.0\n"
 
 
+def check_kitti_output(root: str | os.PathLike, sequence: str, overwrite: bool = False) -> tuple[Path, Path]:
+    """(sequence folder, poses file) of a KITTI output, checked before any work (see check_output_dir).
+
+    A poses file is replaced only together with the tools' own sequence folder beside it.
+    """
+    root = Path(root)
+    seq_out = check_output_dir(root / "sequences" / str(sequence), overwrite)
+    poses_out = Path(os.path.abspath(root / "poses" / f"{sequence}.txt"))
+    if (poses_out.exists() or poses_out.is_symlink()) and not seq_out.exists():
+        raise UserError(f"{poses_out} exists without the sequence folder {seq_out}; remove it or choose another root")
+    return seq_out, poses_out
+
+
 def write_kitti_sequence(root: str | os.PathLike, frames: Iterable[Frame], sequence: str = "00",
                          overwrite: bool = False) -> int:
     """Write frames as KITTI ``ROOT/sequences/XX/{velodyne,times.txt,calib.txt}`` + ``ROOT/poses/XX.txt``.
@@ -179,20 +190,14 @@ def write_kitti_sequence(root: str | os.PathLike, frames: Iterable[Frame], seque
     The frames' poses are LiDAR poses, so calib.txt holds an identity ``Tr`` (camera = LiDAR) and
     poses/XX.txt holds the LiDAR poses themselves; KittiSequence reads back exactly what was written.
     Frames without intensity get reflectance 0. No poses file is written when no frame has a pose.
-    Everything is written under a temporary directory in ROOT and renamed into place; an existing
-    sequence or poses file is refused unless ``overwrite``. Returns the number of frames written.
+    The sequence folder is staged and renamed into place (the poses file just before it); an
+    existing output is replaced only with ``overwrite`` and only when the tools wrote it
+    (:func:`check_kitti_output`). Returns the number of frames written.
     """
-    root = Path(root)
     sequence = str(sequence)
-    seq_out = root / "sequences" / sequence
-    poses_out = root / "poses" / f"{sequence}.txt"
-    existing = [p for p in (seq_out, poses_out) if p.exists()]
-    if existing and not overwrite:
-        raise UserError(f"{existing[0]} exists (use --overwrite to replace it)")
-    root.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".kitti-{sequence}.", suffix=".partial", dir=root))
-    try:
-        velodyne = tmp / "velodyne"
+    seq_out, poses_out = check_kitti_output(root, sequence, overwrite)
+    with staged_directory(seq_out, overwrite) as stage:
+        velodyne = stage / "velodyne"
         velodyne.mkdir()
         stamps: list[float] = []
         poses: list[np.ndarray | None] = []
@@ -209,23 +214,10 @@ def write_kitti_sequence(root: str | os.PathLike, frames: Iterable[Frame], seque
         with_pose = sum(p is not None for p in poses)
         if with_pose not in (0, len(poses)):
             raise UserError(f"only {with_pose} of {len(poses)} frames have a pose; KITTI needs all or none")
-        (tmp / "times.txt").write_text("".join(f"{repr(s)}\n" for s in stamps))
-        (tmp / "calib.txt").write_text(_IDENTITY_TR)
+        (stage / "times.txt").write_text("".join(f"{repr(s)}\n" for s in stamps))
+        (stage / "calib.txt").write_text(_IDENTITY_TR)
         if with_pose:
-            atomic_write_text(tmp / "poses.txt", kitti_poses_text(np.stack(poses)))
-        _move_into_place(tmp, seq_out, poses_out, bool(with_pose))
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+            atomic_write_text(poses_out, kitti_poses_text(np.stack(poses)))
+        elif poses_out.exists():
+            poses_out.unlink()  # a stale ground truth must not pair with the new scans
     return len(stamps)
-
-
-def _move_into_place(tmp: Path, seq_out: Path, poses_out: Path, with_pose: bool) -> None:
-    seq_out.parent.mkdir(parents=True, exist_ok=True)
-    poses_out.parent.mkdir(parents=True, exist_ok=True)
-    if seq_out.exists():
-        shutil.rmtree(seq_out) if seq_out.is_dir() else seq_out.unlink()
-    if with_pose:
-        os.replace(tmp / "poses.txt", poses_out)
-    elif poses_out.exists():
-        poses_out.unlink()  # a stale ground truth must not pair with the new scans
-    os.replace(tmp, seq_out)  # tmp holds exactly the sequence folder's contents now

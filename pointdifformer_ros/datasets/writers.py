@@ -2,20 +2,19 @@
 
 Message definitions are embedded (rosbag2 format version 9), so the bag reads back without a
 typestore. The bag is written under a temporary folder next to the output and renamed into
-place only when complete.
+place only when complete (:func:`~pointdifformer_ros.atomic.staged_directory`).
 """
 from __future__ import annotations
 
 import os
-import shutil
 import sys
-import tempfile
 from decimal import Decimal
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
+from pointdifformer_ros.atomic import staged_directory
 from pointdifformer_ros.datasets.bag import default_typestore
 from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC, LIDAR_FRAME, POINTS_TOPIC, WORLD_FRAME, Frame
 from pointdifformer_ros.errors import UserError
@@ -90,19 +89,6 @@ class _Messages:
         return bytes(self.store.serialize_cdr(msg, "nav_msgs/msg/Odometry"))
 
 
-def check_output(path: Path, overwrite: bool) -> None:
-    """Refuse an existing output unless overwrite."""
-    if (path.exists() or path.is_symlink()) and not overwrite:
-        raise UserError(f"{path} exists (use --overwrite to replace it)")
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    else:
-        path.unlink()
-
-
 def write_bag(path: str | os.PathLike, frames: Iterable[Frame], *, storage: str = "mcap",
               points_topic: str = POINTS_TOPIC, gt_topic: str = GROUND_TRUTH_TOPIC,
               lidar_frame: str = LIDAR_FRAME, world_frame: str = WORLD_FRAME, overwrite: bool = False,
@@ -120,17 +106,13 @@ def write_bag(path: str | os.PathLike, frames: Iterable[Frame], *, storage: str 
 
     if storage not in STORAGES:
         raise UserError(f"storage must be one of {', '.join(STORAGES)}, got {storage!r}")
-    path = Path(path)
-    check_output(path, overwrite)
-    path.parent.mkdir(parents=True, exist_ok=True)
     messages = _Messages(lidar_frame, world_frame)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     count = 0
-    try:
-        staged = tmp / path.name  # the storage file inside is named after the folder, so keep the name
+    # the storage file inside is named after the folder, so the staged folder has the final name
+    with staged_directory(path, overwrite, create=False) as staged:
         with Writer(staged, version=9, storage_plugin=plugin) as writer, \
-                tqdm(total=total, unit="scan", desc=f"writing {path.name}", disable=not progress,
+                tqdm(total=total, unit="scan", desc=f"writing {Path(path).name}", disable=not progress,
                      file=sys.stderr) as bar:
             points_conn = writer.add_connection(points_topic, "sensor_msgs/msg/PointCloud2", typestore=messages.store)
             gt_conn = None
@@ -145,9 +127,4 @@ def write_bag(path: str | os.PathLike, frames: Iterable[Frame], *, storage: str 
                 bar.update(1)
         if count == 0:
             raise UserError("no frames to write")
-        if path.exists() or path.is_symlink():
-            _remove(path)
-        os.replace(staged, path)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return count

@@ -15,10 +15,7 @@ import argparse
 import dataclasses
 import json
 import math
-import os
-import shutil
 import sys
-import tempfile
 import textwrap
 import time
 from dataclasses import dataclass, field
@@ -27,6 +24,7 @@ from typing import Callable, Iterable, Protocol
 
 import numpy as np
 
+from pointdifformer_ros.atomic import check_output_dir, staged_directory
 from pointdifformer_ros.evaluation import metrics
 from pointdifformer_ros.datasets.base import Frame, SequenceReader
 from pointdifformer_ros.errors import ScanError, UserError
@@ -325,16 +323,8 @@ def _jsonable(value: object) -> object:
 
 
 def _check_out(args: argparse.Namespace) -> Path | None:
-    if args.out is None:
-        return None
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} exists and is not a directory")
-    if out.exists() and not args.overwrite:
-        raise UserError(f"--out {out} already exists (pass --overwrite to replace it)")
-    if not out.parent.exists():
-        raise UserError(f"--out {out}: parent directory {out.parent} does not exist")
-    return out
+    """The --out folder, checked before any work: writable, and replaceable when it exists."""
+    return None if args.out is None else check_output_dir(args.out, args.overwrite)
 
 
 def _run_all(names: list[str], make: Callable[[str], OdometryMethod], factory: Callable[[], SequenceReader],
@@ -474,31 +464,10 @@ def _write_json(path: Path, doc: dict[str, object]) -> None:
 
 
 def _atomic_dir(out: Path, fill: Callable[[Path], None]) -> None:
-    """Fill a temporary sibling directory, then move it to ``out`` (replacing an old one)."""
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
+    """Fill a staging folder, then move it to ``out``; _check_out already refused an existing
+    ``out`` without --overwrite, and the staging helper refuses to replace anything unmarked."""
+    with staged_directory(out, overwrite=True) as tmp:
         fill(tmp)
-        _publish_permissions(tmp)
-        if out.exists():
-            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
-            os.replace(out, trash / out.name)
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-def _publish_permissions(folder: Path) -> None:
-    """mkdtemp/mkstemp create private (0700/0600) entries; give the results the usual umask modes."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(folder, 0o777 & ~umask)
-    for entry in folder.iterdir():
-        if entry.is_file():
-            os.chmod(entry, 0o666 & ~umask)
 
 
 def trajectory_filenames(method: str) -> tuple[str, str]:

@@ -3,11 +3,10 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
+from pointdifformer_ros.atomic import staged_directory
 from pointdifformer_ros.errors import UserError
 
 # A fixed-seed urban HDL-64E sequence on a random smooth trajectory (no ../shared data needed):
@@ -54,14 +53,10 @@ def demo_sequence(progress: bool = True, config: dict[str, object] | None = None
         raise UserError(f"cannot create the cache directory {root}: {exc.strerror}") from None
     print(f"simulating the demo sequence ({config['frames']} {config['sensor']} scans, once; cached in {path})",
           file=sys.stderr)
-    tmp = Path(tempfile.mkdtemp(prefix=".demo-", suffix=".partial", dir=root))
     try:
-        write_simulation(tmp, SimConfig(**config), "kitti", progress=progress)  # type: ignore[arg-type]
-        try:
-            os.replace(tmp, path)
-        except OSError:  # another run finished first: use its copy
-            if not (path / "poses" / "00.txt").is_file():
-                raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        with staged_directory(path) as tmp:
+            write_simulation(tmp, SimConfig(**config), "kitti", progress=progress)  # type: ignore[arg-type]
+    except UserError:  # another run finished first: use its copy
+        if not (path / "poses" / "00.txt").is_file():
+            raise
     return path

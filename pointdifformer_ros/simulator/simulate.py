@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
+from pointdifformer_ros.atomic import check_output_dir
 from pointdifformer_ros.datasets.base import Frame
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.simulator.meshes import Mesh
@@ -268,11 +268,13 @@ def write_simulation(out: str | os.PathLike, config: SimConfig, fmt: str = "kitt
 
     if fmt not in FORMATS:
         raise UserError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
-    out = Path(out)
-    targets = [out / "sequences" / "00", out / "poses" / "00.txt"] if fmt == "kitti" else [out]
-    existing = [t for t in targets if t.exists() or t.is_symlink()]
-    if existing and not overwrite:  # fail before the scene is built (the writers check again)
-        raise UserError(f"{existing[0]} exists (use --overwrite to replace it)")
+    # fail before the scene is built (the writers check again)
+    if fmt == "kitti":
+        from pointdifformer_ros.datasets.kitti import check_kitti_output
+
+        check_kitti_output(out, "00", overwrite)
+    else:
+        check_output_dir(out, overwrite)
     sim = Simulator(config)
     frames = tqdm(sim, total=len(sim), unit="scan", desc="simulating", disable=not progress)
     if fmt == "kitti":
