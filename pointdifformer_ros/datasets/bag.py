@@ -7,12 +7,16 @@ PoseWithCovarianceStamped or TransformStamped topic, or from a TUM or KITTI file
 matched to each scan by stamp (KITTI files, which have no stamps, by index; their poses are
 taken as LiDAR poses, with no camera calibration applied).
 Bags without embedded message definitions are decoded with the ROS 2 Humble typestore.
+A message that cannot be read (an MCAP chunk failing its checksum) or decoded (bad CDR) is
+skipped, counted and named in one warning line (:class:`SkipLog`); only a bag with nothing
+readable fails.
 """
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, NamedTuple
 
 import numpy as np
 
@@ -64,16 +68,125 @@ def header_ns(msg: Any) -> int:
 
 
 def pose_of(msg: Any, msgtype: str) -> np.ndarray:
-    """4x4 pose of a ground-truth message of one of GT_TYPES."""
+    """4x4 pose of a ground-truth message of one of GT_TYPES; UserError for a non-finite
+    position or a zero-norm / non-finite quaternion (a non-unit one is normalised)."""
     if msgtype == "geometry_msgs/msg/TransformStamped":
         t, q = msg.transform.translation, msg.transform.rotation
     else:
         pose = msg.pose if msgtype == "geometry_msgs/msg/PoseStamped" else msg.pose.pose
         t, q = pose.position, pose.orientation
+    xyzw = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+    position = np.array([t.x, t.y, t.z], dtype=np.float64)
+    if not (np.isfinite(xyzw).all() and np.linalg.norm(xyzw) > 1e-9):
+        raise UserError(f"quaternion {xyzw.tolist()} is zero or not finite")
+    if not np.isfinite(position).all():
+        raise UserError(f"position {position.tolist()} is not finite")
     out = np.eye(4)
-    out[:3, :3] = rotation_from_quaternion(np.array([q.x, q.y, q.z, q.w]))
-    out[:3, 3] = (t.x, t.y, t.z)
+    out[:3, :3] = rotation_from_quaternion(xyzw)
+    out[:3, 3] = position
     return out
+
+
+class Message(NamedTuple):
+    """One message of a bag: its index within its topic, connection, record time (ns), raw data,
+    and why it could not be read (None when ``raw`` is there)."""
+
+    index: int
+    connection: Any
+    time_ns: int
+    raw: Any
+    error: str | None = None
+
+
+def _reason(exc: Exception) -> str:
+    text = " ".join(str(exc).split()) or "no details"
+    return f"{type(exc).__name__}: {text[:200]}"
+
+
+class SkipLog:
+    """The messages of one bag that could not be used, for one summary line."""
+
+    _reported: set[str] = set()
+
+    def __init__(self, source: object):
+        self.source = str(source)
+        self.lines: list[str] = []
+
+    def add(self, what: str, reason: str) -> None:
+        self.lines.append(f"{what}: {reason}")
+
+    def summary(self, shown: int = 3) -> str:
+        more = len(self.lines) - shown
+        return (f"skipped {len(self.lines)} unreadable message(s): " + "; ".join(self.lines[:shown])
+                + (f"; and {more} more" if more > 0 else ""))
+
+    def warn(self) -> None:
+        """Print the summary on stderr (once per process for the same text), if anything was skipped."""
+        line = f"warning: {self.source}: {self.summary()}"
+        if self.lines and line not in SkipLog._reported:
+            SkipLog._reported.add(line)
+            print(line, file=sys.stderr)
+
+    def __len__(self) -> int:
+        return len(self.lines)
+
+
+def _chunk_spans(reader: Any) -> list[tuple[int, int, tuple[tuple[str, int], ...]]]:
+    """(first, last record time, ((topic, messages), ...)) of every chunk of the bag's MCAP files;
+    empty for other storages. rosbags keeps the chunk index on its storage readers."""
+    spans = []
+    for bag in getattr(reader, "readers", ()):
+        storage = getattr(bag, "storage", None)
+        for store in getattr(storage, "storages", None) or [storage]:
+            topics = {c.id: c.topic for c in getattr(store, "connections", ())}
+            for chunk in getattr(store, "chunks", None) or ():
+                counts = tuple(sorted((topics.get(cid, ""), n) for cid, n in chunk.channel_count.items()))
+                spans.append((chunk.message_start_time, chunk.message_end_time, counts))
+    return spans
+
+
+def read_messages(reader: Any, connections: list[Any]) -> Iterator[Message]:
+    """Every message of ``connections`` in record order, readable or not (then ``raw`` is None).
+
+    An MCAP chunk that cannot be read (checksum mismatch, bad compression) yields its messages
+    with the error, and reading resumes after it. Other storages have no chunk index to resume
+    from: after a read error, the messages not read yet are yielded with the error.
+    """
+    topics = {c.topic: c for c in connections}
+    index = dict.fromkeys(topics, 0)
+    start, last, skipped = None, -1, set()
+    while True:
+        try:
+            for conn, ns, raw in reader.messages(connections=connections, start=start):
+                yield Message(index[conn.topic], conn, ns, raw)
+                index[conn.topic] += 1
+                last = ns
+            return
+        except Exception as exc:  # rosbags raises several unrelated types for damaged data
+            error = _reason(exc)
+        bad = min((s for s in _chunk_spans(reader) if s[1] > last and s not in skipped
+                   and any(t in topics and n for t, n in s[2])), default=None)
+        if bad is None:
+            for topic, conn in topics.items():
+                for i in range(index[topic], reader.topics[topic].msgcount):
+                    yield Message(i, conn, last, None, f"unreadable after record time {last} ns: {error}")
+            return
+        skipped.add(bad)
+        for topic, n in bad[2]:
+            for _ in range(n if topic in topics else 0):
+                yield Message(index[topic], topics[topic], bad[0], None, f"unreadable chunk: {error}")
+                index[topic] += 1
+        start = bad[1] + 1
+
+
+def decode(reader: Any, message: Message) -> tuple[Any, str | None]:
+    """(the decoded message, None), or (None, why) when it cannot be read or decoded."""
+    if message.raw is None:
+        return None, message.error
+    try:
+        return reader.deserialize(message.raw, message.connection.msgtype), None
+    except Exception as exc:  # bad CDR surfaces as several exception types
+        return None, f"cannot decode: {_reason(exc)}"
 
 
 def _describe(topics: dict[str, Any]) -> str:
@@ -127,7 +240,8 @@ class BagSequence:
     """Frames from a PointCloud2 topic of a bag, with ground truth when a pose topic or gt_file gives it.
 
     A scan with no ground-truth stamp within ``gt_tolerance_s`` (default 5 ms) raises UserError
-    when it is reached. ``start``/``limit`` count PointCloud2 messages in record order.
+    when it is reached. ``start``/``limit`` count PointCloud2 messages in record order, unreadable
+    ones included; ``skipped`` (a :class:`SkipLog`) lists the scans the last full iteration skipped.
     """
 
     def __init__(self, path: str | os.PathLike, points_topic: str | None = None, gt_topic: str | None = None,
@@ -138,6 +252,7 @@ class BagSequence:
         if gt_topic is not None and gt_file is not None:
             raise UserError("give ground truth either as a topic or as a file, not both")
         self.gt_tolerance_ns = int(round(gt_tolerance_s * 1e9))
+        self.skipped = SkipLog(self.path)
         reader = open_reader(self.path)
         try:
             topics = reader.topics
@@ -170,23 +285,37 @@ class BagSequence:
         return self._gt_poses is not None
 
     def _check_fields(self, reader: Any, connections: list[Any]) -> None:
-        """Fail before any output is written when the scans lack x, y or z."""
+        """Fail before any output is written when the scans lack x, y or z (or none decodes)."""
         from pointdifformer_ros.pointcloud2 import read_scan
 
-        conn, _, raw = next(reader.messages(connections=connections))
-        try:
-            read_scan(reader.deserialize(raw, conn.msgtype))
-        except UserError as exc:
-            raise UserError(f"{self.path} {self.points_topic}: {exc}") from None
+        why = None
+        for message in read_messages(reader, connections):
+            msg, why = decode(reader, message)
+            if msg is not None:
+                try:
+                    read_scan(msg)
+                except UserError as exc:
+                    raise UserError(f"{self.path} {self.points_topic}: {exc}") from None
+                return
+        raise UserError(f"{self.path} {self.points_topic}: no scan can be read ({why})")
 
     def _read_gt_topic(self, reader: Any, info: Any) -> tuple[np.ndarray, np.ndarray]:
         stamps, poses = [], []
-        for conn, _, raw in reader.messages(connections=info.connections):
-            msg = reader.deserialize(raw, conn.msgtype)
+        skips = SkipLog(self.path)
+        for message in read_messages(reader, info.connections):
+            msg, why = decode(reader, message)
+            if msg is None:
+                skips.add(f"ground-truth message {message.index} of {self.gt_topic}", why)
+                continue
+            try:
+                poses.append(pose_of(msg, message.connection.msgtype))
+            except UserError as exc:
+                raise UserError(f"{self.path} {self.gt_topic}: ground-truth message {message.index} "
+                                f"(stamp {header_ns(msg) / _NS:.9f} s): {exc}") from None
             stamps.append(header_ns(msg))
-            poses.append(pose_of(msg, conn.msgtype))
+        skips.warn()
         if not poses:
-            raise UserError(f"ground-truth topic {self.gt_topic} in {self.path} has no messages")
+            raise UserError(f"ground-truth topic {self.gt_topic} in {self.path} has no readable messages")
         ns = np.asarray(stamps, dtype=np.int64)
         order = np.argsort(ns, kind="stable")
         return ns[order], np.stack(poses)[order]
@@ -209,20 +338,36 @@ class BagSequence:
         return self.count
 
     def __iter__(self) -> Iterator[Frame]:
+        """The readable scans of the range; the others are skipped, reported and kept in ``skipped``."""
         from pointdifformer_ros.pointcloud2 import read_scan
 
+        self.skipped = skips = SkipLog(self.path)
+        yielded = 0
         reader = open_reader(self.path)
         try:
-            connections = reader.topics[self.points_topic].connections
-            for index, (conn, _, raw) in enumerate(reader.messages(connections=connections)):
+            for message in read_messages(reader, reader.topics[self.points_topic].connections):
+                index = message.index
                 if index < self.first:
                     continue
                 if index >= self.first + self.count:
                     break
-                msg = reader.deserialize(raw, conn.msgtype)
+                what = f"scan {index} of {self.points_topic} (recorded at {message.time_ns / _NS:.9f} s)"
+                msg, why = decode(reader, message)
+                if msg is None:
+                    skips.add(what, why)
+                    continue
+                try:
+                    scan = read_scan(msg)
+                except UserError as exc:
+                    skips.add(what, str(exc))
+                    continue
                 stamp_ns = header_ns(msg)
-                scan = read_scan(msg)
                 yield Frame(stamp=stamp_ns / _NS, points=scan.xyz, pose=self._gt_for(index, stamp_ns),
                             intensity=scan.intensity, ring=scan.ring, time=scan.time)
+                yielded += 1
         finally:
             reader.close()
+        if not yielded:
+            raise UserError(f"{self.path} {self.points_topic}: none of the {self.count} scans in the chosen range "
+                            f"can be read ({skips.summary(1)})")
+        skips.warn()

@@ -77,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
 
     count = write_bag(args.out, frames(), storage=args.storage, overwrite=args.overwrite, total=len(reader),
                       progress=not args.no_progress)
+    skipped = len(getattr(reader, "skipped", ()))
     print(f"wrote {count} scans and {with_pose} ground-truth poses from {reader.name} to {args.out} "
-          f"({args.storage})")
+          f"({args.storage})" + (f"; skipped {skipped} unreadable scan(s) (see the warning)" if skipped else ""))
     return 0

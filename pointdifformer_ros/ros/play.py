@@ -4,8 +4,9 @@ For machines without ``ros2 bag``. Publishes the bag's only PointCloud2 topic (o
 ``--source-topic``) under its own name (or ``--topic``), the ground truth
 (``/ground_truth/odometry`` when present, or ``--gt-topic``) under its own name, and with
 ``--clock`` a /clock that follows the bag's record time, all at the recorded rate x ``--rate``.
-ROS 2 bags are published as the recorded CDR bytes (no decoding); ROS 1 bags are decoded and
-copied field by field into rclpy messages.
+ROS 2 bags are published as the recorded CDR bytes (decoded only to check them); ROS 1 bags are
+decoded and copied field by field into rclpy messages. Unreadable or undecodable messages are
+skipped, reported and counted.
 """
 from __future__ import annotations
 
@@ -85,6 +86,20 @@ def _check_arguments(args: argparse.Namespace) -> None:
         value = getattr(args, name)
         if value is not None and not value.startswith("/"):
             setattr(args, name, "/" + value)  # bag topics are absolute names
+    if args.topic is not None:
+        _check_topic_name(args.topic, "--topic")
+
+
+def _check_topic_name(name: str, what: str) -> None:
+    """UserError unless ``name`` is a valid fully qualified ROS 2 topic name."""
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_full_topic_name import validate_full_topic_name
+
+    try:
+        validate_full_topic_name(name)
+    except InvalidTopicNameException as exc:
+        reason = str(exc).splitlines()[0].split(": ", 1)[-1].rstrip(":")
+        raise UserError(f"{what} {name!r} is not a valid ROS 2 topic name: {reason}") from None
 
 
 class _Player:
@@ -147,13 +162,13 @@ class _Player:
             # Never past the next message's time: /clock must not run backwards when it is sent.
             self.publish_clock(min(bag_ns_at(time.monotonic()), until_ns))
 
-    def publish(self, connection: Any, rawdata: Any) -> None:
+    def publish(self, connection: Any, rawdata: Any, decoded: Any) -> None:
         if self.is_ros2:
             data = rawdata if isinstance(rawdata, bytes) else bytes(rawdata)  # the recorded CDR as is
         else:
             from pointdifformer_ros.ros.conversions import to_rclpy
 
-            data = to_rclpy(self.reader.deserialize(rawdata, connection.msgtype), self.classes[connection.topic])
+            data = to_rclpy(decoded, self.classes[connection.topic])
         self.publishers[connection.topic].publish(data)
 
     def close(self) -> None:
@@ -170,7 +185,7 @@ class _Player:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pointdifformer_ros.datasets.bag import open_reader
+    from pointdifformer_ros.datasets.bag import SkipLog, decode, open_reader, read_messages
 
     _check_arguments(args)
     reader = open_reader(args.bag)
@@ -180,6 +195,10 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"{args.bag} is an empty bag (no messages)")
         scans, gt = plan_routes(reader.topics, args.bag, args.source_topic, args.topic, args.gt_topic, args.no_gt)
         routes = [scans] + ([gt] if gt else [])
+        for route in routes:
+            if route.target == route.source:
+                _check_topic_name(route.target, f"topic in {args.bag} (rename it with --topic)"
+                                  if route is scans else f"ground-truth topic in {args.bag}")
         connections = [c for r in routes for c in reader.topics[r.source].connections]
         if reader.is2:
             for c in connections:
@@ -194,23 +213,33 @@ def run(args: argparse.Namespace) -> int:
         if args.wait > 0 and not player.wait_for_subscriber(args.wait):
             print(f"play: no subscriber on {scans.target} after {args.wait:g} s; publishing anyway", file=sys.stderr)
         counts = {r.source: 0 for r in routes}
+        skips = SkipLog(args.bag)
         started = time.monotonic()
         while True:
             wall0, bag0 = time.monotonic(), None
-            for connection, ns, rawdata in reader.messages(connections=connections):
+            for message in read_messages(reader, connections):
+                connection, ns = message.connection, message.time_ns
+                decoded, why = decode(reader, message)
+                if decoded is None:
+                    skips.add(f"message {message.index} of {connection.topic} (recorded at {ns / 1e9:.9f} s)", why)
+                    continue
                 if bag0 is None:
                     bag0 = ns
                 wall = wall0 + (ns - bag0) * 1e-9 / args.rate
                 player.sleep_until(wall, lambda now, b=bag0: b + int((now - wall0) * args.rate * 1e9), ns)
                 player.publish_clock(ns)
-                player.publish(connection, rawdata)
+                player.publish(connection, message.raw, decoded)
                 counts[connection.topic] += 1
+            if not counts[scans.source]:
+                raise UserError(f"none of the {n_scans} scans on {scans.source} in {args.bag} can be read "
+                                f"({skips.summary(1)})")
+            skips.warn()
             if not args.loop:
                 break
         elapsed = time.monotonic() - started
         print(f"play: published {counts[scans.source]} scans"
-              + (f" and {counts[gt.source]} ground-truth messages" if gt else "") + f" in {elapsed:.2f} s",
-              file=sys.stderr)
+              + (f" and {counts[gt.source]} ground-truth messages" if gt else "") + f" in {elapsed:.2f} s"
+              + (f"; skipped {len(skips)} unreadable message(s) per pass" if skips else ""), file=sys.stderr)
         return 0
     finally:
         if player is not None:
