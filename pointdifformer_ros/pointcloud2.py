@@ -192,7 +192,7 @@ def read_cloud(
 
 @dataclass
 class ScanFields:
-    """The fields of a LiDAR scan that the odometry uses, rows with non-finite values removed.
+    """The fields of a LiDAR scan that the odometry uses, rows with non-finite x, y or z removed.
 
     xyz: (N, 3) float32, C-contiguous. intensity: (N,) float32 or None. ring: (N,) uint16 or None.
     time: (N,) float64 seconds relative to the scan stamp, or None. stamp: the scan stamp (s).
@@ -261,7 +261,8 @@ def relative_time(values: np.ndarray, stamp_ns: int) -> np.ndarray:
 def read_scan(msg: Any, stamp: float | None = None) -> ScanFields:
     """x, y, z (+ intensity, ring, per-point time when present) of a PointCloud2 scan.
 
-    Rows where x, y, z, intensity or time is NaN/Inf are dropped from every returned array.
+    Rows where x, y or z is NaN/Inf are dropped from every returned array; a NaN intensity or
+    time stays (the point is still a point), so ``intensity`` and ``time`` may hold NaN.
     Intensity is read from ``intensity``/``reflectivity``/``i``, ring from ``ring``, time from
     ``time``/``t``/``timestamp`` (any numeric type, see :func:`relative_time`).
     stamp: the scan stamp in seconds; default the header stamp.
@@ -284,7 +285,7 @@ def read_scan(msg: Any, stamp: float | None = None) -> ScanFields:
     else:
         whole, nanosec = sec_to_stamp_parts(stamp)
         stamp_ns = whole * _NS_PER_S + nanosec
-    mask = _finite_mask({n: cols[n] for n in wanted if n != ring_name}, 1)
+    mask = _finite_mask({axis: cols[axis] for axis in ("x", "y", "z")}, 1)
     if mask is not None and mask.all():
         mask = None
 

@@ -183,11 +183,13 @@ def test_read_only_buffer_is_never_written_and_reads_are_zero_copy():
     scan.xyz += 1  # read_scan returns its own arrays
     assert data.tobytes() == before
     # A writable caller buffer is neither made read-only nor writable through the returned views.
-    rclpy_data = array.array("B", before)
-    msg.data = rclpy_data
-    cols = read_cloud(msg)
-    assert not cols["x"].flags.writeable
-    rclpy_data[0] = rclpy_data[0]  # still writable for its owner
+    for owned in (array.array("B", before), np.frombuffer(bytearray(before), dtype=np.uint8)):
+        msg.data = owned
+        cols = read_cloud(msg)
+        assert not cols["x"].flags.writeable
+        assert getattr(owned, "flags", np.ones(1).flags).writeable  # the owner's array keeps its flag
+        owned[15] = 0x7F  # x[1]'s top byte: its owner can still write, and the views see it (zero copy)
+        assert cols["x"][1] == np.inf and bytes(owned[:12]) == before[:12]
 
 
 def test_bad_layouts_raise_scan_errors():
@@ -224,21 +226,29 @@ def test_read_scan_missing_axis_names_the_field():
         read_scan(msg)
 
 
-def test_read_scan_drops_nonfinite_rows_consistently():
+def test_read_scan_drops_only_rows_with_nonfinite_coordinates():
     arrays = scan_arrays(10)
     arrays["x"][2] = np.nan
+    arrays["z"][3] = -np.inf
     arrays["intensity"][5] = np.inf
     arrays["time"] = np.linspace(0, 0.09, 10).astype(np.float32)
     arrays["time"][7] = np.nan
     msg = create_cloud(rb_header(), arrays, cloud_type=RB_CLOUD, field_type=RB_FIELD)
     xyz, intensity, ring, time = read_scan(msg)
-    keep = np.array([i for i in range(10) if i not in (2, 5, 7)])
-    assert xyz.shape == (7, 3) and xyz.dtype == np.float32 and xyz.flags.c_contiguous
+    keep = np.array([i for i in range(10) if i not in (2, 3)])  # a bad intensity or time keeps the point
+    assert xyz.shape == (8, 3) and xyz.dtype == np.float32 and xyz.flags.c_contiguous
     np.testing.assert_array_equal(xyz[:, 1], arrays["y"][keep])
     np.testing.assert_array_equal(intensity, arrays["intensity"][keep])
     np.testing.assert_array_equal(ring, arrays["ring"][keep])
     assert ring.dtype == np.uint16 and time.dtype == np.float64
-    np.testing.assert_allclose(time, arrays["time"][keep].astype(np.float64))
+    np.testing.assert_allclose(time, arrays["time"][keep].astype(np.float64))  # NaN stays NaN
+
+
+def test_nan_intensity_everywhere_keeps_every_point():
+    arrays = scan_arrays(50)
+    arrays["intensity"][:] = np.nan
+    scan = read_scan(create_cloud(rb_header(), arrays, cloud_type=RB_CLOUD, field_type=RB_FIELD))
+    assert len(scan.xyz) == 50 and np.isnan(scan.intensity).all()
 
 
 def test_read_scan_intensity_alias_and_optional_fields():

@@ -18,13 +18,15 @@ from pointdifformer_ros.atomic import atomic_write_text
 from pointdifformer_ros.errors import UserError
 
 
-def _rows(path: Path, width: int, kind: str) -> np.ndarray:
-    """Parse a whitespace-separated numeric file into (M, width) float64, skipping blank/# lines."""
+def _rows(path: Path, width: int, kind: str) -> tuple[np.ndarray, list[int]]:
+    """Parse a whitespace-separated numeric file into (M, width) float64, skipping blank/# lines,
+    and the line number of each row."""
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"cannot read {kind} file {path}: {exc.__class__.__name__}: {exc}") from None
     rows: list[list[float]] = []
+    linenos: list[int] = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         stripped = line.strip()
         if not stripped or stripped.startswith("#"):
@@ -39,9 +41,10 @@ def _rows(path: Path, width: int, kind: str) -> np.ndarray:
         if not all(np.isfinite(values)):
             raise UserError(f"{path}:{lineno}: non-finite value in {kind} line")
         rows.append(values)
+        linenos.append(lineno)
     if not rows:
         raise UserError(f"{path}: no poses in {kind} file")
-    return np.asarray(rows, dtype=np.float64)
+    return np.asarray(rows, dtype=np.float64), linenos
 
 
 def _poses_from_rows(rows: np.ndarray) -> np.ndarray:
@@ -51,19 +54,36 @@ def _poses_from_rows(rows: np.ndarray) -> np.ndarray:
     return poses
 
 
+# How far from a rotation a KITTI pose's 3x3 block may be (the official files print ~7 digits).
+ROTATION_TOLERANCE = 1e-3
+
+
 def read_kitti_poses(path: str | os.PathLike) -> np.ndarray:
-    """Read a KITTI pose file -> (M, 4, 4) float64, exactly as written (no re-orthonormalisation)."""
-    return _poses_from_rows(_rows(Path(path), 12, "KITTI pose"))
+    """Read a KITTI pose file -> (M, 4, 4) float64, exactly as written (no re-orthonormalisation).
+
+    A pose whose 3x3 block is not a rotation (to :data:`ROTATION_TOLERANCE`), such as an all-zero
+    row, is a UserError naming the line.
+    """
+    path = Path(path)
+    rows, linenos = _rows(path, 12, "KITTI pose")
+    poses = _poses_from_rows(rows)
+    rot = poses[:, :3, :3]
+    off = np.abs(rot @ np.swapaxes(rot, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    bad = np.flatnonzero((off > ROTATION_TOLERANCE) | (np.abs(np.linalg.det(rot) - 1.0) > ROTATION_TOLERANCE))
+    if bad.size:
+        raise UserError(f"{path}:{linenos[bad[0]]}: pose {bad[0]} is not a rigid transform (its 3x3 block is "
+                        f"not a rotation, e.g. all zeros)")
+    return poses
 
 
 def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM trajectory -> (stamps (M,) seconds, poses (M, 4, 4)); quaternions are normalised."""
     path = Path(path)
-    rows = _rows(path, 8, "TUM")
+    rows, linenos = _rows(path, 8, "TUM")
     norms = np.linalg.norm(rows[:, 4:8], axis=1)
     if np.any(norms < 1e-9):
         bad = int(np.argmax(norms < 1e-9))
-        raise UserError(f"{path}: zero quaternion in pose {bad + 1}")
+        raise UserError(f"{path}:{linenos[bad]}: zero quaternion in pose {bad}")
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
     poses[:, :3, 3] = rows[:, 1:4]

@@ -138,8 +138,11 @@ class KissIcpOdometry:
         odo = self._odometry
         stamps = np.zeros(0)
         if self._deskew and times is not None:
-            stamps = np.asarray(times, dtype=np.float64)[finite]
-            if np.ptp(stamps) <= 0:  # KISS-ICP divides by the time span
+            stamps = np.array(times, dtype=np.float64)[finite]
+            known = np.isfinite(stamps)
+            if not known.all() and known.any():  # a point without a time is taken at mid-sweep
+                stamps[~known] = np.median(stamps[known])
+            if not known.any() or np.ptp(stamps) <= 0:  # KISS-ICP divides by the time span
                 stamps = np.zeros(0)
         before = odo.last_pose.copy()
         odo.register_frame(points[finite], stamps)  # the first scan aligns to an empty map: identity
