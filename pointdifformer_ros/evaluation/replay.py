@@ -28,6 +28,7 @@ from pointdifformer_ros.atomic import check_output_dir, staged_directory
 from pointdifformer_ros.evaluation import metrics
 from pointdifformer_ros.datasets.base import Frame, SequenceReader
 from pointdifformer_ros.errors import ScanError, UserError
+from pointdifformer_ros.optional import require
 from pointdifformer_ros.odometry.pipeline import MAX_SAMPLINGS, OdometryPipeline, PipelineConfig, Registrar
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.simulator import demo
@@ -276,6 +277,12 @@ def _method_names(args: argparse.Namespace) -> list[str]:
     names = ([] if args.no_model else [MODEL_METHOD]) + baselines
     if not names:
         raise UserError("nothing to run: --no-model without any --baseline")
+    # optional dependencies fail here, before the model is loaded or anything runs
+    for name, module in (("icp", "small_gicp"), ("kiss-icp", "kiss_icp")):
+        if name in names:
+            require(module, f"the {name} baseline")
+    if args.out is not None:
+        require("matplotlib", "--out (its plots)")
     return names
 
 

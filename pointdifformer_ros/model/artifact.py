@@ -192,6 +192,8 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     for key in ("num_points", "k", "hks_channels", "config"):
         if key not in meta:
             raise UserError(f"model file {path}: metadata lacks {key!r}")
+    if not isinstance(meta["config"], dict) or not isinstance(meta["config"].get("hks"), dict):
+        raise UserError(f"model file {path}: metadata lacks 'config.hks' (the HKS settings the model was trained with)")
     return meta
 
 

@@ -54,7 +54,10 @@ class ModelRegistrar:
         self.precision = artifact.precision
         self.metadata: dict[str, Any] = artifact.metadata
         self.num_points: int = int(self.metadata["num_points"])
-        self.hks_config = HKSConfig(**self.metadata["config"]["hks"])
+        try:
+            self.hks_config = HKSConfig(**self.metadata["config"]["hks"])
+        except (TypeError, ValueError) as exc:
+            raise UserError(f"model file {self.path}: metadata 'config.hks' is not valid ({exc})") from None
         self._encode = artifact.encode
         self._register = artifact.register
         self.last_timings_ms: dict[str, float] = {}

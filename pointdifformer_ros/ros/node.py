@@ -644,9 +644,35 @@ def _stamp_text(msg: PointCloud2) -> str:
         return "?"
 
 
+def _check_params_files(argv: list[str]) -> None:
+    """Name a missing ``--params-file`` plainly (rcl reports it as a parse failure with C sources)."""
+    import os
+
+    for i, arg in enumerate(argv):
+        if arg == "--params-file":
+            path = argv[i + 1] if i + 1 < len(argv) else None
+            if path is None or not os.path.isfile(path):
+                raise UserError(f"--params-file {path or '(missing)'}: no such file")
+
+
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``odometry_node``: 0 on a normal or Ctrl-C exit, 2 on bad configuration."""
-    rclpy.init(args=args)
+    import re
+
+    from rclpy.logging import LoggingSeverity, get_logger_level, set_logger_level
+
+    previous = get_logger_level("rcl")
+    set_logger_level("rcl", LoggingSeverity.FATAL)  # rcl logs a bad argument itself: no second line
+    try:
+        _check_params_files(sys.argv[1:] if args is None else list(args))
+        rclpy.init(args=args)
+    except (UserError, RuntimeError) as exc:  # rclpy's RCLError: bad ROS arguments or parameter file
+        message = " ".join(re.sub(r",? at \S+:\d+", "", str(exc)).split())
+        print(f"odometry_node: error: {message}", file=sys.stderr)
+        return 2
+    finally:
+        if get_logger_level("rcl") == LoggingSeverity.FATAL:  # unless --log-level set it meanwhile
+            set_logger_level("rcl", previous)
     node: OdometryNode | None = None
     try:
         node = OdometryNode()

@@ -9,6 +9,7 @@ import argparse
 from pathlib import Path
 
 from pointdifformer_ros.errors import UserError
+from pointdifformer_ros.optional import require
 from pointdifformer_ros.simulator.presets import PRESETS
 from pointdifformer_ros.simulator.sensors import SENSORS
 from pointdifformer_ros.simulator.simulate import FORMATS
@@ -57,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
 
         if args.sensor != "hdl64":
             raise UserError("--realism-report compares with KITTI's HDL-64E; use --sensor hdl64")
+        require("matplotlib", "--realism-report (its bird's-eye image)")
         image = Path(args.image) if args.image else DEFAULT_IMAGE
         print(realism_report(data_root(args.data_root) / "kitti_odometry", args.preset, args.seed,
                              10 if args.frames is None else args.frames, image))
