@@ -52,15 +52,49 @@ def test_kiss_icp_loop_tracks_and_deskews_only_with_times():
     err = metrics.pair_errors(rels[1:], gt)
     assert err.rte_m.max() < 0.03 and err.rre_deg.max() < 0.1
 
-    timed = make_frames(4, with_time=True, distort=True)
+    timed = make_frames(2, with_time=True, distort=True)
     on, off = KissIcpOdometry(), KissIcpOdometry()
-    a = [on.step(f.points, f.time) for f in timed]
-    b = [off.step(f.points, None) for f in timed]
+    on.step(timed[0].points, timed[0].time)
+    off.step(timed[0].points, None)
     assert on._deskew is True and off._deskew is False
-    # from the third scan on KISS-ICP has a velocity estimate and deskews: the inputs differ
-    assert not np.allclose(a[3], b[3], atol=1e-6)
     with pytest.raises(ScanError):
         KissIcpOdometry().step(np.full((50, 3), np.nan, dtype=np.float32))
+
+
+def _deskewed_third_scan(times_of) -> np.ndarray:
+    """The third scan as KISS-ICP deskewed it: scans 0 and 1 are exact views (so its velocity estimate
+    is the true motion), scan 2 is distorted by the ~1 m the LiDAR moves during its sweep."""
+    frames = make_frames(2, with_time=True) + make_frames(3, with_time=True, distort=True)[2:]
+    kiss = KissIcpOdometry()
+    kiss.step(frames[0].points, times_of(frames[0]))
+    seen = []
+    register = kiss._odometry.register_frame
+    kiss._odometry.register_frame = lambda points, stamps: seen.append(register(points, stamps)) or seen[-1]
+    for f in frames[1:]:
+        assert np.all(np.isfinite(kiss.step(f.points, times_of(f))))
+    return np.asarray(seen[-1][0])  # register_frame returns (deskewed frame, registration source)
+
+
+def test_kiss_icp_deskews_in_the_direction_of_the_sweep():
+    """Deskewed with the per-point times, the distorted scan lands on the world from the pose at the
+    end of its sweep (KISS-ICP's reference); times of the wrong sign, or none, leave it smeared."""
+    from scipy.spatial import cKDTree
+
+    from test_replay_world import make_world, vehicle_pose
+
+    tree = cKDTree(make_world())
+    end = vehicle_pose(2 + 0.0999 / 0.1)
+
+    def residual(times_of) -> float:
+        scan = _deskewed_third_scan(times_of)
+        return float(np.median(tree.query(scan @ end[:3, :3].T + end[:3, 3])[0]))
+
+    right = residual(lambda f: f.time)
+    reversed_sign = residual(lambda f: np.float32(0.0999) - f.time)
+    with_nan = residual(lambda f: np.where(np.arange(len(f.time)) % 50 == 0, np.float32(np.nan), f.time))
+    assert right < 0.08, right  # the velocity estimate is good to a few cm
+    assert reversed_sign > 2 * right and residual(lambda f: None) > 3 * right, (right, reversed_sign)
+    assert with_nan < 0.08, with_nan  # a point without a time is taken at mid-sweep, not a NaN pose
 
 
 def test_kiss_icp_is_deterministic():

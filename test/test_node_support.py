@@ -80,6 +80,7 @@ class Recorder:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.messages: dict[str, list[Any]] = {}
+        self.arrivals: dict[str, list[float]] = {}  # time.monotonic() at each message's callback
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
@@ -95,10 +96,12 @@ class Recorder:
     def subscribe(self, msg_type: type, topic: str, qos: Any = 100) -> None:
         with self._lock:
             self.messages.setdefault(topic, [])
+            self.arrivals.setdefault(topic, [])
 
         def keep(msg: Any) -> None:
             with self._lock:
                 self.messages[topic].append(msg)
+                self.arrivals[topic].append(time.monotonic())
 
         self.node.create_subscription(msg_type, topic, keep, qos)
 
@@ -108,7 +111,7 @@ class Recorder:
 
     def clear(self) -> None:
         with self._lock:
-            for v in self.messages.values():
+            for v in (*self.messages.values(), *self.arrivals.values()):
                 v.clear()
 
     def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:

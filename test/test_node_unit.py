@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ast
 import sys
+import threading
 import time
 import types
 
@@ -29,7 +30,6 @@ from pointdifformer_ros.geometry import invert, make_pose, rotation_from_quatern
 from pointdifformer_ros.preprocess import PreprocessConfig  # noqa: E402
 from pointdifformer_ros.ros.node import (PARAMETER_NAMES, PARAMETERS, LatestQueue, NodeSettings,  # noqa: E402
                                      OdometryNode, _WarnLimiter)
-from pointdifformer_ros.odometry.pipeline import covariance_from_quality  # noqa: E402
 from pointdifformer_ros.registration import Registration  # noqa: E402
 from pointdifformer_ros.ros.conversions import (body_twist, matrix_from_pose_msg,  # noqa: E402
                                                 matrix_from_transform_msg, to_rclpy)
@@ -311,7 +311,8 @@ def test_odometry_is_expressed_for_base_frame_with_a_nontrivial_extrinsic(ros):
 
 
 def test_covariance_is_the_registration_covariance_carried_into_base_frame(ros):
-    """Monte Carlo: perturb the LiDAR motion by the model's covariance, read it in base_link."""
+    """A LiDAR-frame perturbation xi of the motion is Ad xi in base_link; Ad is measured column by
+    column with expm/logm (not the code's formula), and the covariance must be Ad C Ad^T."""
     lidar_step = _se3(np.array([1.0, 0.1, 0.0, 0.0, 0.0, 0.05]))
     quality = 0.6
     node = _node(ros, ScriptedRegistrar([lidar_step], quality=quality), base_to_lidar=EXTRINSIC_LIST)
@@ -322,19 +323,57 @@ def test_covariance_is_the_registration_covariance_carried_into_base_frame(ros):
         node.destroy_node()
     cov = np.asarray(out.odometry.pose.covariance).reshape(6, 6)
     np.testing.assert_array_equal(cov, np.asarray(out.relative.pose.covariance).reshape(6, 6))
-    lidar_cov = covariance_from_quality(quality)
-    rng = np.random.default_rng(0)
+    lidar_cov = np.diag([0.01] * 3 + [1e-4] * 3) / quality**2  # the documented base variances / quality^2
     base_step = EXTRINSIC @ lidar_step @ invert(EXTRINSIC)
-    samples = []
-    for xi in rng.multivariate_normal(np.zeros(6), lidar_cov, size=3000):
-        perturbed = EXTRINSIC @ (lidar_step @ _se3(xi)) @ invert(EXTRINSIC)
-        samples.append(_vee(np.real(logm(invert(base_step) @ perturbed))))
-    empirical = np.cov(np.array(samples).T)
-    scale = np.sqrt(np.outer(np.diag(empirical), np.diag(empirical)))
-    assert np.all(np.abs(cov - empirical) <= 0.08 * scale + 1e-12)
-    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    eps = 1e-5
+    adjoint = np.stack([_vee(np.real(logm(invert(base_step) @ EXTRINSIC @ lidar_step @ _se3(eps * e)
+                                          @ invert(EXTRINSIC)))) / eps for e in np.eye(6)], axis=1)
+    np.testing.assert_allclose(cov, adjoint @ lidar_cov @ adjoint.T, rtol=1e-4, atol=1e-12)
     twist_cov = np.asarray(out.odometry.twist.covariance).reshape(6, 6)
     np.testing.assert_allclose(twist_cov, cov / (DT_NS / SEC) ** 2)
+
+
+A, B = 0.01, 1e-4  # documented pose variances at quality 1: translation (m^2), rotation (rad^2)
+
+
+@pytest.mark.parametrize("quality, scale", [
+    (1.0, 1.0),  # the base variances
+    (0.1, 100.0),  # 1 / quality^2
+    (1.5, 1.0),  # quality is clipped to 1 from above
+    (1e-6, 1e6),  # and to 1e-3 from below
+])
+def test_pose_and_twist_covariance_in_fixed_numbers(ros, quality, scale):
+    node = _node(ros, ScriptedRegistrar([_se3(np.array([1.0, 0, 0, 0, 0, 0]))], quality=quality), base_frame="lidar")
+    try:
+        node.process_cloud(_cloud(0))
+        out = node.process_cloud(_cloud(1))
+    finally:
+        node.destroy_node()
+    expected = np.diag([A * scale] * 3 + [B * scale] * 3)
+    np.testing.assert_allclose(np.asarray(out.odometry.pose.covariance).reshape(6, 6), expected, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(out.odometry.twist.covariance).reshape(6, 6), expected * 100.0,
+                               rtol=1e-9)  # / dt^2, dt = 0.1 s
+
+
+def test_covariance_in_base_link_with_a_real_extrinsic_in_fixed_numbers(ros):
+    """LiDAR 1 m ahead of base_link, yawed 90 deg: Ad = [[R, [p]x R], [0, R]] on an isotropic
+    covariance gives a I + b [p]x [p]x^T, b [p]x and b I, with p = (1, 0, 0), worked out by hand."""
+    extrinsic = [1.0, 0.0, 0.0, 0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)]
+    node = _node(ros, ScriptedRegistrar([_se3(np.array([1.0, 0, 0, 0, 0, 0]))], quality=1.0),
+                 base_to_lidar=extrinsic, base_frame="base_link")
+    try:
+        node.process_cloud(_cloud(0))
+        out = node.process_cloud(_cloud(1))
+    finally:
+        node.destroy_node()
+    expected = np.array([[A, 0, 0, 0, 0, 0],
+                         [0, A + B, 0, 0, 0, -B],
+                         [0, 0, A + B, 0, B, 0],
+                         [0, 0, 0, B, 0, 0],
+                         [0, 0, B, 0, B, 0],
+                         [0, -B, 0, 0, 0, B]])
+    np.testing.assert_allclose(np.asarray(out.odometry.pose.covariance).reshape(6, 6), expected, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(out.odometry.twist.covariance).reshape(6, 6), expected * 100.0, atol=1e-13)
 
 
 def test_constant_covariance_mode(ros):
@@ -547,31 +586,57 @@ def test_latest_queue_drops_the_oldest():
     assert q.get(0.0) is None
 
 
+class GatedRegistrar(ScriptedRegistrar):
+    """Its first encode blocks until ``gate`` is set: the model is "busy" for as long as the test wants."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.gate = threading.Event()
+
+    def encode(self, points: np.ndarray) -> int:
+        self.gate.wait(timeout=10.0)
+        return super().encode(points)
+
+
 def test_worker_keeps_the_latest_scan_under_a_flood(ros):
-    """The callback never waits for the (slow) model; the worker drops the oldest and ends on the newest."""
-    registrar = ScriptedRegistrar(delay=0.05)
+    """The callback never waits for the (busy) model; the worker drops the oldest and ends on the newest."""
+    registrar = GatedRegistrar()
     node = _node(ros, registrar, start_worker=True, base_frame="lidar", queue_size=1)
     published = []
     node.publish = published.append
     clouds = [_cloud(k) for k in range(12)]
     try:
-        started = time.monotonic()
         for msg in clouds:
-            node._on_cloud(msg)
-        callback_s = time.monotonic() - started
+            node._on_cloud(msg)  # a callback that waited for the model would block here for 10 s
+        assert registrar.encoded == 0 and not published  # every callback returned while the model was busy
+        registrar.gate.set()
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and not (published and published[-1].odometry.header.stamp ==
                                                    clouds[-1].header.stamp):
             time.sleep(0.01)
         status = {kv.key: kv.value for kv in node.diagnostics().values}
     finally:
+        registrar.gate.set()
         node.close()
         node.destroy_node()
-    assert callback_s < 0.05  # 12 callbacks take less than one inference
     assert published[-1].odometry.header.stamp == clouds[-1].header.stamp
-    assert node._queue.dropped >= 5 and len(published) + node._queue.dropped == 12
-    assert int(status["scans_dropped"]) == node._queue.dropped and float(status["window_drop_rate"]) > 0.3
-    assert float(status["latency_ms_mean"]) >= 50.0
+    # the worker held one scan (the first, or a later one if it started late); queue size 1 kept the newest
+    assert len(published) in (1, 2) and node._queue.dropped == 12 - len(published)
+    assert int(status["scans_dropped"]) == node._queue.dropped and float(status["window_drop_rate"]) > 0.8
+
+
+def test_latency_counts_from_the_callback_not_from_the_worker(ros):
+    """A scan that waited 0.5 s in the queue reports 0.5 s more latency than processing time."""
+    node = _node(ros, ScriptedRegistrar(delay=0.02), base_frame="lidar")
+    node.publish = lambda outputs: None
+    try:
+        node._handle(_cloud(0), time.monotonic() - 0.5)  # received by the callback 0.5 s ago
+        status = {kv.key: kv.value for kv in node.diagnostics().values}
+    finally:
+        node.destroy_node()
+    latency, processing = float(status["latency_ms_mean"]), float(status["processing_ms_mean"])
+    assert processing >= 20.0  # the model's 20 ms
+    assert 500.0 <= latency - processing < 530.0, (latency, processing)
 
 
 def test_warn_limiter_counts_suppressed_messages():

@@ -78,7 +78,8 @@ def test_average_of_rigid_transforms():
     np.testing.assert_allclose(mean[:3, :3], np.eye(3), atol=1e-12)
     np.testing.assert_allclose(mean[:3, 3], [2.0, 0, 0])
     one = average_registrations([Registration(a, np.array([1.0, 2, 3]), 1, True)])
-    np.testing.assert_allclose(one[:3, :3], a) and np.testing.assert_allclose(one[:3, 3], [1, 2, 3])
+    np.testing.assert_allclose(one[:3, :3], a)
+    np.testing.assert_allclose(one[:3, 3], [1, 2, 3])
 
 
 @pytest.mark.parametrize("samplings", [0, 17])

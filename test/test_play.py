@@ -92,12 +92,12 @@ def test_play_publishes_every_scan_ground_truth_and_clock(bag):
         recorder.subscribe(PointCloud2, "/renamed")
         recorder.subscribe(Odometry, GROUND_TRUTH_TOPIC)
         recorder.subscribe(Clock, "/clock")
-        started = time.monotonic()
         result = _play(bag, "--topic", "renamed", "--rate", "2", "--clock", "50")
         assert result.returncode == 0, result.stderr
         assert recorder.wait_for(lambda: len(recorder.got("/renamed")) == N_SCANS
                                  and len(recorder.got(GROUND_TRUTH_TOPIC)) == N_SCANS, 10)
         clouds, gts, clocks = recorder.got("/renamed"), recorder.got(GROUND_TRUTH_TOPIC), recorder.got("/clock")
+        arrivals = recorder.arrivals["/renamed"]
     finally:
         recorder.close()
     assert f"published {N_SCANS} scans and {N_SCANS} ground-truth messages" in result.stderr
@@ -113,8 +113,8 @@ def test_play_publishes_every_scan_ground_truth_and_clock(bag):
     clock_ns = [m.clock.sec * 1_000_000_000 + m.clock.nanosec for m in clocks]
     assert len(clocks) >= N_SCANS and clock_ns == sorted(clock_ns)
     assert clock_ns[0] >= expected_ns[0] - 1 and clock_ns[-1] >= expected_ns[-1]
-    # 0.7 s of recording at 2x takes >= 0.35 s; the process as a whole well under the timeout.
-    assert time.monotonic() - started > 0.35
+    # --rate 2 paces the 0.7 s recording over 0.35 s: not unpaced (~0 s), not at the recorded rate (0.7 s)
+    assert 0.3 < arrivals[-1] - arrivals[0] < 0.6, np.diff(arrivals)
 
 
 def test_play_ros1_bag_best_effort(tmp_path):

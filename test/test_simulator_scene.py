@@ -36,11 +36,13 @@ def test_moving_cars_never_touch_the_ego(sim):
             assert np.min(np.linalg.norm(cars[:, :2, 3] - ego[:2, 3], axis=1)) > 2.2
 
 
-def test_traffic_moves(sim):
-    if not sim.scene.actors:
-        pytest.skip(f"no traffic drawn for {sim.preset.name}")
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_traffic_moves(preset):
+    sim = Simulator(SimConfig(preset=preset, **{**SMALL, "seed": 1}))  # seed 1 draws moving cars in every preset
+    assert sim.scene.actors, f"no traffic drawn for {preset}"
     a, b = sim.scene.actor_poses(0.0), sim.scene.actor_poses(1.0)
     moved = np.linalg.norm(a[:, :2, 3] - b[:, :2, 3], axis=1)
+    assert np.any(moved > 3.0)
     assert np.all((moved > 3.0) | (moved == 0.0))  # clipped at the road's ends
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -155,7 +156,13 @@ def test_outputs_of_a_run(data_root, tmp_path):
     with open(out / "train_log.csv") as f:
         rows = list(csv.DictReader(f))
     val_rows = [r for r in rows if r["val_rte_rmse_cm"]]
-    assert [r["step"] for r in val_rows] == ["4", "6", "8", "12"] and all(float(r["val_rr_5deg_2m"]) >= 0 for r in val_rows)
+    assert [r["step"] for r in val_rows] == ["4", "6", "8", "12"]
+    for r in val_rows:  # the log carries each validation's own numbers, which are fractions of its 3 pairs
+        saved = json.loads((out / "val" / f"step_{int(r['step']):07d}.json").read_text())
+        for key in ("rr_5deg_2m", "rte_rmse_cm", "rre_rmse_deg"):
+            assert float(r[f"val_{key}"]) == pytest.approx(saved[key], rel=1e-5), key  # 6 digits in the CSV
+        assert saved["pairs"] == 3 and saved["rr_5deg_2m"] * 3 == pytest.approx(round(saved["rr_5deg_2m"] * 3))
+        assert saved["rte_rmse_cm"] > 0
     assert len([r for r in rows if r["loss"]]) == 12 and result.step == 12
     assert list(result.val["per_source"]) == ["val:00"] and result.val["pairs"] == 3
     assert (out / "summary.json").is_file() and (out / "config.yaml").is_file()
