@@ -121,6 +121,70 @@ def test_kitti_devkit_needs_100m():
     assert len(metrics.kitti_devkit_errors(gt, gt)) == 1
 
 
+def evo_errors(ref, est) -> tuple[float, float, float]:
+    """evo's APE RMSE (m) after SE(3) alignment, and its RPE RMSE over consecutive frames: translation
+    (cm) and rotation angle (deg)."""
+    import copy
+
+    from evo.core import metrics as evo_metrics
+
+    aligned = copy.deepcopy(est)
+    aligned.align(ref, correct_scale=False)
+    ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+    ape.process_data((ref, aligned))
+    rpe = {}
+    for relation in (evo_metrics.PoseRelation.translation_part, evo_metrics.PoseRelation.rotation_angle_deg):
+        metric = evo_metrics.RPE(relation, delta=1, delta_unit=evo_metrics.Unit.frames, all_pairs=False)
+        metric.process_data((ref, est))
+        rpe[relation] = metric.get_statistic(evo_metrics.StatisticsType.rmse)
+    return (ape.get_statistic(evo_metrics.StatisticsType.rmse),
+            100 * rpe[evo_metrics.PoseRelation.translation_part], rpe[evo_metrics.PoseRelation.rotation_angle_deg])
+
+
+def _path(poses: np.ndarray):
+    from evo.core.trajectory import PosePath3D
+
+    return PosePath3D(poses_se3=list(poses))
+
+
+def test_ate_and_pair_errors_agree_with_evo():
+    """An independent implementation (evo's APE with SE(3) alignment and RPE over consecutive frames)."""
+    gt = wiggly_gt(40)
+    rng = np.random.default_rng(5)
+    noisy = [make_pose(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.05, 3))
+             for _ in range(39)]
+    est = chain([s @ n for s, n in zip(metrics.relative_motions(gt), noisy)])
+    m = metrics.evaluate(gt, est)
+    ate, rte_cm, rre_deg = evo_errors(_path(gt), _path(est))
+    assert m["ate_rmse_m"] > 0.05  # the drift is real
+    assert m["ate_rmse_m"] == pytest.approx(ate, rel=1e-9)
+    assert m["rte_norm_rmse_cm"] == pytest.approx(rte_cm, rel=1e-9)
+    assert m["rre_geodesic_rmse_deg"] == pytest.approx(rre_deg, rel=1e-9)
+
+
+def test_kitti_devkit_translation_drift_on_a_turning_trajectory():
+    """1 % scale error on a 20 m circle, 1 m of arc per frame: a segment's error is 1 % of its
+    chord 2R |sin(n / 2R)| (n frames apart), not of its length; by hand, segments of L = 100 m
+    (n = 101) start at frames 0, 10, ..., 110 and of 200 m (n = 201) at 0 and 10 in 221 frames."""
+    radius = 20.0
+    angle = np.arange(221) / radius
+    gt = np.stack([make_pose(Rotation.from_euler("z", a).as_matrix(), [radius * np.sin(a), radius * (1 - np.cos(a)), 0])
+                   for a in angle])
+    est = gt.copy()
+    est[:, :3, 3] *= 1.01
+
+    def chord(n: int) -> float:
+        return 2 * radius * abs(math.sin(n / (2 * radius)))
+
+    expected = [0.01 * chord(101) / 100] * 12 + [0.01 * chord(201) / 200] * 2
+    rows = metrics.kitti_devkit_errors(gt, est)
+    assert sorted(rows[:, 1].tolist()) == [100.0] * 12 + [200.0] * 2
+    t_rel, r_rel = metrics.kitti_drift(gt, est)
+    assert t_rel == pytest.approx(100 * np.mean(expected), rel=1e-9)
+    assert t_rel == pytest.approx(0.2254, abs=1e-4)  # chords of 23.13 m and 38.05 m: far below a straight 1 %
+    assert r_rel == pytest.approx(0.0, abs=1e-5)  # arccos of a trace within rounding of 3
+
+
 def test_ate_removes_rigid_offset_but_not_zero_mean_noise():
     gt = wiggly_gt()
     offset = make_pose(Rotation.from_euler("xyz", [3, -2, 40], degrees=True).as_matrix(), [5, -7, 1])

@@ -18,6 +18,7 @@ from pointdifformer_ros.datasets.base import Frame
 from pointdifformer_ros.datasets.kitti import write_kitti_sequence
 from pointdifformer_ros.datasets.poses import write_tum
 from pointdifformer_ros.datasets.writers import write_bag
+from test_metrics import evo_errors
 from test_replay_world import make_frames
 
 BOREAS_HEADER = ("GPSTime,easting,northing,altitude,vel_east,vel_north,vel_up,roll,pitch,heading,"
@@ -78,9 +79,14 @@ def test_trajectories_read_back_by_evo(kitti_root, tmp_path):
     est_kitti = file_interface.read_kitti_poses_file(str(out / "icp_trajectory_kitti.txt"))
     np.testing.assert_allclose(np.stack(est_tum.poses_se3), np.stack(est_kitti.poses_se3), atol=1e-6)
     np.testing.assert_allclose(est_tum.poses_se3[0], frames[0].pose, atol=1e-9)  # anchored at GT
-    # the file's trajectory reproduces the reported ATE
-    ate = metrics.ate_rmse(np.stack(gt_tum.poses_se3), np.stack(est_tum.poses_se3))
-    assert ate == pytest.approx(read_metrics(out)["methods"]["icp"]["ate_rmse_m"], abs=1e-6)
+    # evo, from the written files alone, reproduces the reported ATE and per-pair errors
+    m = read_metrics(out)["methods"]["icp"]
+    ate, rte_cm, rre_deg = evo_errors(gt_tum, est_tum)
+    assert m["ate_rmse_m"] > 1e-4  # not trivially zero
+    assert ate == pytest.approx(m["ate_rmse_m"], rel=1e-6, abs=1e-9)
+    assert rte_cm == pytest.approx(m["rte_norm_rmse_cm"], rel=1e-6)
+    assert rre_deg == pytest.approx(m["rre_geodesic_rmse_deg"], rel=1e-6)
+
 
 
 def test_replay_is_deterministic(kitti_root, tmp_path):

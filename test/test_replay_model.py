@@ -13,11 +13,11 @@ import pytest
 
 from pointdifformer_ros import cli
 from pointdifformer_ros.evaluation import metrics
-from pointdifformer_ros.evaluation import replay
 from pointdifformer_ros.datasets import open_sequence
 from pointdifformer_ros.datasets.kitti import write_kitti_sequence
 from pointdifformer_ros.model.runtime import load_registrar, shipped_model_path
-from pointdifformer_ros.odometry.pipeline import OdometryPipeline
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
+from pointdifformer_ros.preprocess import PreprocessConfig
 from test_replay_world import make_frames
 
 
@@ -68,7 +68,12 @@ def test_replay_runs_exactly_the_shared_pipeline(model_path, kitti_root, tmp_pat
     assert run_replay([kitti_root, "--model", model_path, "--seed", 0, "--out", out]) == 0
     written = np.loadtxt(out / "trajectory_kitti.txt").reshape(-1, 3, 4)
     reg = load_registrar(model_path)
-    pipe = OdometryPipeline(reg, replay.replay_pipeline_config(replay.model_preprocess(reg), seed=0))
+    # spelled out, not replay's helpers: the default preprocessing at the model's N (these models'
+    # metadata names no other), sampling seed 0, one sampling, and no chain resets offline
+    assert "preprocess" not in reg.metadata and "preprocess" not in (reg.metadata.get("training") or {})
+    config = PipelineConfig(preprocess=PreprocessConfig(num_points=reg.num_points), seed=0, samplings=1,
+                            max_time_gap=0.0, reset_on_backwards=False)
+    pipe = OdometryPipeline(reg, config)
     frames = list(open_sequence(kitti_root))
     direct = np.stack([frames[0].pose @ pipe.process(f.stamp, f.points).pose for f in frames])
     np.testing.assert_allclose(written, direct[:, :3, :], atol=1e-9)
