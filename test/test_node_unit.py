@@ -636,7 +636,7 @@ def test_latency_counts_from_the_callback_not_from_the_worker(ros):
         node.destroy_node()
     latency, processing = float(status["latency_ms_mean"]), float(status["processing_ms_mean"])
     assert processing >= 20.0  # the model's 20 ms
-    assert 500.0 <= latency - processing < 530.0, (latency, processing)
+    assert 499.9 <= latency - processing < 530.0, (latency, processing)  # both rounded to 0.01 ms
 
 
 def test_warn_limiter_counts_suppressed_messages():
