@@ -8,7 +8,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "pointdifformer_ros"
 
 # Lowest first. A room may import from its own layer's modules and from any layer below.
 LAYERS: list[set[str]] = [
-    {"errors", "geometry", "atomic", "registration", "preprocess", "pointcloud2"},  # numpy core
+    {"errors", "geometry", "atomic", "registration", "preprocess", "pointcloud2", "optional"},  # numpy core
     {"datasets"},  # one reader per format
     {"model", "simulator"},  # the network and its runtime; the LiDAR simulator
     {"odometry"},  # the scan -> pose pipeline and its map refinement

@@ -16,10 +16,7 @@ import dataclasses
 import importlib
 import json
 import math
-import os
-import shutil
 import sys
-import tempfile
 import textwrap
 import time
 from dataclasses import dataclass, field
@@ -28,12 +25,14 @@ from typing import Callable, Iterable, Protocol
 
 import numpy as np
 
+from pointdifformer_ros.atomic import check_output_dir, staged_directory
 from pointdifformer_ros.evaluation import metrics
 from pointdifformer_ros.datasets.base import Frame, SequenceReader
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.odometry.pipeline import (INITIAL_GUESSES, MAX_SAMPLINGS, REFINEMENTS, OdometryPipeline,
                                                   PipelineConfig)
 from pointdifformer_ros.registration import Registrar
+from pointdifformer_ros.optional import require
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.simulator import demo
 from pointdifformer_ros.evaluation.robustness import (PAPER_CROP_BOX, PAPER_NOISE_SIGMAS, Knocks, Perturbation,
@@ -348,6 +347,15 @@ def _method_names(args: argparse.Namespace) -> list[str]:
     names = ([] if args.no_model else [MODEL_METHOD]) + baselines
     if not names:
         raise UserError("nothing to run: --no-model without any --baseline")
+    # optional dependencies fail here, before the model is loaded or anything runs
+    for name, module in (("icp", "small_gicp"), ("kiss-icp", "kiss_icp"), ("genz-icp", "genz_icp")):
+        if name in names:
+            require(module, f"the {name} baseline")
+    if MODEL_METHOD in names and args.refinement == "map":
+        for module in ("kiss_icp", "small_gicp"):
+            require(module, "the map refinement (--refinement map; --refinement none runs the model alone)")
+    if args.out is not None:
+        require("matplotlib", "--out (its plots)")
     return names
 
 
@@ -389,16 +397,8 @@ def _jsonable(value: object) -> object:
 
 
 def _check_out(args: argparse.Namespace) -> Path | None:
-    if args.out is None:
-        return None
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} exists and is not a directory")
-    if out.exists() and not args.overwrite:
-        raise UserError(f"--out {out} already exists (pass --overwrite to replace it)")
-    if not out.parent.exists():
-        raise UserError(f"--out {out}: parent directory {out.parent} does not exist")
-    return out
+    """The --out folder, checked before any work: writable, and replaceable when it exists."""
+    return None if args.out is None else check_output_dir(args.out, args.overwrite)
 
 
 def _run_all(names: list[str], make: Callable[[str], OdometryMethod], reader: SequenceReader,
@@ -431,7 +431,6 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.samplings <= MAX_SAMPLINGS:
         raise UserError(f"--samplings must be in [1, {MAX_SAMPLINGS}], got {args.samplings}")
     config = replay_pipeline_config(None, args.seed, args.samplings, args.refinement, args.initial_guess)
-    _require_method_libraries(names, config)
     registrar, model_pre, model_info = (None, None, None)
     if MODEL_METHOD in names and config.uses_model:  # before the input: a missing model fails before a demo simulation
         registrar, model_pre, model_info = _load_model(args, cpu_threads=1 if config.refinement == "map" else None)
@@ -470,23 +469,6 @@ def run(args: argparse.Namespace) -> int:
         _write_outputs(out, doc, runs, gt, input_info)
         print(f"wrote {out}/ (metrics.json, trajectories, plots)")
     return 0
-
-
-def _require_method_libraries(names: list[str], config: PipelineConfig) -> None:
-    """A missing optional library fails before any scan is read, with its install hint."""
-    needs = {"icp": ["small_gicp"], "kiss-icp": ["kiss_icp"], "genz-icp": ["genz_icp"]}
-    wanted = [lib for n in names for lib in needs.get(n, [])]
-    if MODEL_METHOD in names and config.refinement == "map":
-        from pointdifformer_ros.odometry.refinement import require_libraries
-
-        require_libraries()
-    for lib in dict.fromkeys(wanted):
-        try:
-            importlib.import_module(lib)
-        except ImportError:
-            pkg = lib.replace("_", "-")
-            raise UserError(f"--baseline {pkg if pkg != 'small-gicp' else 'icp'} needs the {pkg} package: "
-                            f"pip install {pkg}") from None
 
 
 def _add_pipeline_stats(result: dict[str, object], stats: dict[str, object]) -> None:
@@ -595,31 +577,10 @@ def _write_json(path: Path, doc: dict[str, object]) -> None:
 
 
 def _atomic_dir(out: Path, fill: Callable[[Path], None]) -> None:
-    """Fill a temporary sibling directory, then move it to ``out`` (replacing an old one)."""
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
+    """Fill a staging folder, then move it to ``out``; _check_out already refused an existing
+    ``out`` without --overwrite, and the staging helper refuses to replace anything unmarked."""
+    with staged_directory(out, overwrite=True) as tmp:
         fill(tmp)
-        _publish_permissions(tmp)
-        if out.exists():
-            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
-            os.replace(out, trash / out.name)
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-def _publish_permissions(folder: Path) -> None:
-    """mkdtemp/mkstemp create private (0700/0600) entries; give the results the usual umask modes."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(folder, 0o777 & ~umask)
-    for entry in folder.iterdir():
-        if entry.is_file():
-            os.chmod(entry, 0o666 & ~umask)
 
 
 def trajectory_filenames(method: str) -> tuple[str, str]:

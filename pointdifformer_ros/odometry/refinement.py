@@ -26,8 +26,7 @@ import numpy as np
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import adjoint, invert, nearest_rotation, se3_exp, se3_log
-
-INSTALL_HINT = "pip install kiss-icp small-gicp (or set refinement: none)"
+from pointdifformer_ros.optional import require
 
 
 @dataclass(frozen=True)
@@ -97,12 +96,9 @@ class Alignment:
 
 
 def require_libraries() -> None:
-    """Fail early, with the install hint, when kiss-icp or small_gicp is missing."""
+    """Fail early, with the install command, when kiss-icp or small_gicp is missing."""
     for module in ("kiss_icp", "small_gicp"):
-        try:
-            __import__(module)
-        except ImportError:
-            raise UserError(f"map refinement needs the {module.replace('_', '-')} package: {INSTALL_HINT}") from None
+        require(module, "the map refinement (refinement: map; refinement: none runs the model alone)")
 
 
 def agree(a: np.ndarray, b: np.ndarray, metres: float, degrees: float) -> bool:
