@@ -23,6 +23,7 @@ import numpy as np
 from pointdifformer_ros.errors import ScanError
 from pointdifformer_ros.geometry import invert
 from pointdifformer_ros.odometry.pipeline import PipelineConfig
+from pointdifformer_ros.odometry.refinement import sweep_times
 from pointdifformer_ros.registration import Registration
 from pointdifformer_ros.preprocess import PreprocessConfig
 
@@ -150,14 +151,7 @@ class ScanToMapOdometry:
         if self._odometry is None:
             self._start(times is not None)
         odo = self._odometry
-        stamps = np.zeros(0)
-        if self._deskew and times is not None:
-            stamps = np.array(times, dtype=np.float64)[finite]
-            known = np.isfinite(stamps)
-            if not known.all() and known.any():  # a point without a time is taken at mid-sweep
-                stamps[~known] = np.median(stamps[known])
-            if not known.any() or np.ptp(stamps) <= 0:  # the packages divide by the time span
-                stamps = np.zeros(0)
+        stamps = sweep_times(times, finite) if self._deskew else np.zeros(0)
         before = odo.last_pose.copy()
         odo.register_frame(points[finite], stamps)  # the first scan aligns to an empty map: identity
         relative = invert(before) @ odo.last_pose

@@ -101,6 +101,20 @@ def require_libraries() -> None:
         require(module, "the map refinement (refinement: map; refinement: none runs the model alone)")
 
 
+def sweep_times(times: np.ndarray | None, keep: np.ndarray) -> np.ndarray:
+    """Per-point times for kiss-icp's deskew (which normalises them to their span), or an empty
+    array (no deskew) when there are none or they span nothing or more than a second. A point
+    without a time is taken at mid-sweep."""
+    if times is None:
+        return np.zeros(0)
+    stamps = np.array(times, dtype=np.float64)[keep]
+    known = np.isfinite(stamps)
+    if not known.any():
+        return np.zeros(0)
+    stamps[~known] = np.median(stamps[known])
+    return stamps if 0 < np.ptp(stamps) < 1.0 else np.zeros(0)
+
+
 def agree(a: np.ndarray, b: np.ndarray, metres: float, degrees: float) -> bool:
     """True when two poses differ by less than ``metres`` and ``degrees``."""
     d = invert(a) @ b
@@ -156,12 +170,7 @@ class MapRefiner:
         points = np.asarray(points, dtype=np.float64)[:, :3]
         finite = np.isfinite(points).all(axis=1)
         points = points[finite]
-        stamps = np.zeros(0)
-        if c.deskew and times is not None:
-            t = np.asarray(times, dtype=np.float64)[finite]
-            span = float(np.ptp(t)) if t.size else 0.0
-            if np.isfinite(t).all() and 0 < span < 1.0:  # KISS-ICP normalises times to the span
-                stamps = t
+        stamps = sweep_times(times, finite) if c.deskew else np.zeros(0)
         motion = se3_exp(velocity * float(np.ptp(stamps))) if stamps.size else np.eye(4)
         frame = self._preprocessor.preprocess(points, stamps, motion)
         voxel = self._kiss.mapping.voxel_size
