@@ -69,6 +69,7 @@ class PipelineMethod:
         self.pipeline = OdometryPipeline(registrar, config)
         self.model_relatives: list[np.ndarray | None] = []
         self.model_ms: list[float] = []
+        self.conditions: list[float] = []  # of the translation covariance, per refined scan
 
     def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         result = self.pipeline.process(stamp, points, times)
@@ -76,6 +77,8 @@ class PipelineMethod:
             raise ScanError(f"odometry reset: {result.event}")
         self.model_relatives.append(np.eye(4) if result.first else result.model_relative)
         self.model_ms.append(sum(result.timings_ms.get(k, 0.0) for k in ("preprocess", "encode", "register")))
+        if result.condition is not None:
+            self.conditions.append(result.condition)
         return np.eye(4) if result.first else result.relative
 
     def model_run(self, run: "MethodRun") -> "MethodRun":
@@ -415,6 +418,9 @@ def _run_all(names: list[str], make: Callable[[str], OdometryMethod], reader: Se
         if isinstance(method, PipelineMethod) and name == MODEL_METHOD:
             method.pipeline.close()
             stats = dataclasses.asdict(method.pipeline.stats)
+            if method.conditions:  # how evenly the geometry constrains x, y, z (degenerate above 150)
+                stats["condition_median"] = float(np.median(method.conditions))
+                stats["condition_max"] = float(np.max(method.conditions))
             if method.pipeline.config.refinement == "map" and method.pipeline.config.uses_model and run.poses:
                 runs[MODEL_ONLY_METHOD] = method.model_run(run)
     ordered = {n: runs[n] for n in [MODEL_METHOD, MODEL_ONLY_METHOD, *names] if n in runs}

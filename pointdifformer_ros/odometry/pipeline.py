@@ -83,6 +83,7 @@ class StepResult:
     candidate: str = "first"  # which initial guess won: model, velocity, model+velocity, recovery, fallback
     model_relative: np.ndarray | None = None  # the model's own estimate of relative (None if not run)
     degenerate: bool = False  # the geometry leaves a translation direction poorly constrained
+    condition: float | None = None  # condition number of the translation covariance (refinement only)
 
 
 @dataclass
@@ -267,13 +268,13 @@ class OdometryPipeline:
         refiner.accept(scan, fine.relative, dt, prediction, smooth)
         timings["refine"] = (time.perf_counter() - t2) * 1e3
         return self._commit(stamp, event, encoded, fine.relative, fine.fit, cov, best.candidate.split(":")[0],
-                            model_rel, dt, timings, degenerate=condition > cfg.degenerate_condition)
+                            model_rel, dt, timings, condition)
 
     # ---------------------------------------------------------------- bookkeeping
 
     def _commit(self, stamp: float, event: str | None, encoded: list[object] | None, relative: np.ndarray,
                 quality: float, covariance: np.ndarray, candidate: str, model_relative: np.ndarray | None,
-                dt: float | None, timings: dict[str, float], degenerate: bool = False) -> StepResult:
+                dt: float | None, timings: dict[str, float], condition: float | None = None) -> StepResult:
         first = candidate == "first"
         if first and self.refiner is None:
             self.reset()
@@ -287,9 +288,10 @@ class OdometryPipeline:
         self._previous = encoded
         self._previous_stamp = stamp
         self.stats.candidates[candidate] = self.stats.candidates.get(candidate, 0) + 1
+        degenerate = condition is not None and condition > self.config.degenerate_condition
         self.stats.degenerate += int(degenerate)
         return StepResult(stamp, relative.copy(), self.pose, float(quality), first, event, timings, dt,
-                          covariance, self._pose_covariance.copy(), candidate, model_relative, degenerate)
+                          covariance, self._pose_covariance.copy(), candidate, model_relative, degenerate, condition)
 
     def _check_stamp(self, stamp: float) -> str | None:
         """Why this scan starts a new chain (None: it continues the chain). Changes nothing."""
