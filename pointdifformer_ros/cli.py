@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "convert": ("pointdifformer_ros.datasets.convert", "convert a KITTI or Boreas sequence to a ROS 2 bag"),
     "simulate": ("pointdifformer_ros.simulator.cli", "simulate a LiDAR sequence with exact ground truth"),
     "replay": ("pointdifformer_ros.evaluation.replay", "run the odometry pipeline on a bag or dataset and evaluate it"),
+    "soak": ("pointdifformer_ros.ros.soak", "soak test: many scans through the running node, resident memory sampled"),
     "play": ("pointdifformer_ros.ros.play", "publish a bag's PointCloud2 scans (and ground truth, /clock) over ROS 2"),
     "train": ("pointdifformer_ros.training.cli", "train PointDifformer on simulated or recorded sequences"),
     "export": ("pointdifformer_ros.model.export", "export a training checkpoint to a self-contained model artifact"),
