@@ -44,7 +44,7 @@ class RefinementConfig:
     # drive with --drop-frames 10 and 1 with --knocks 22.5,2.5,0.5 --drop-frames 5, where (1.5,) failed none
     coarse_gates: tuple[float, ...] = (1.5,)
     coarse_iterations: int = 30
-    num_neighbors: int = 10  # for the GICP covariances (small_gicp's own default; 20 cost 11 ms more per scan)
+    num_neighbors: int = 20  # for the GICP covariances (10 saved 11 ms a scan but failed 2 more held-out pairs)
     fit_distance: float = 0.25  # tight inlier gate of the fit score
     min_fit: float = 0.3  # below it no candidate fits (right alignments score 0.35-0.7 by overlap, wrong ones 0.2-0.3)
     agreement_m: float = 0.2  # two coarse results closer than this (and agreement_deg) agree
