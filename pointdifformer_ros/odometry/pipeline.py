@@ -48,7 +48,7 @@ class PipelineConfig:
     refine: RefinementConfig = field(default_factory=RefinementConfig)
     recovery_yaws_deg: tuple[float, ...] = DEFAULT_RECOVERY_YAWS  # tried when no primary candidate fits
     # translation condition number above which the geometry counts as degenerate: measured ~10 in
-    # streets (simulated urban, real KITTI), 60-75 on the simulated highway, 180-260 in the corridor
+    # streets (simulated urban, real KITTI), 75-115 on the simulated highway, 175-215 in the corridor
     degenerate_condition: float = 150.0
 
     def __post_init__(self) -> None:

@@ -232,7 +232,7 @@ class MapRefiner:
     def covariance(self, chosen: Alignment, others: list[Alignment]) -> tuple[np.ndarray, float]:
         """6x6 covariance (x, y, z, rx, ry, rz) of the chosen relative pose in the previous scan's
         frame, and the condition number of its translation part (how unevenly the geometry
-        constrains the three directions: ~10 in a street, ~70 on a highway, ~200 in a corridor).
+        constrains the three directions: ~10 in a street, ~100 on a highway, ~200 in a corridor).
 
         The GICP Hessian (at the coarse estimate, centimetres away), scaled by the reduced
         chi-square of its residuals and by ``hessian_scale``, plus a floor, plus the spread of the
