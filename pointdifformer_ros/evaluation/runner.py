@@ -1,0 +1,213 @@
+"""Replay's method runners: one odometry step per scan, every method over the same (perturbed) scans,
+and the metrics.json object of each run.
+
+The model and the ``icp`` baseline run through :class:`~pointdifformer_ros.odometry.pipeline.OdometryPipeline`,
+the exact code the ROS node runs; ``kiss-icp`` and ``genz-icp`` run their own scan-to-map loop.
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Protocol
+
+import numpy as np
+
+from pointdifformer_ros.datasets.base import Frame, SequenceReader
+from pointdifformer_ros.errors import ScanError, UserError
+from pointdifformer_ros.evaluation import metrics
+from pointdifformer_ros.evaluation.robustness import Perturbation, frame_rng, kept_frames
+from pointdifformer_ros.geometry import invert, transform_points
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
+from pointdifformer_ros.preprocess import PreprocessConfig
+from pointdifformer_ros.registration import Registrar
+
+MODEL_METHOD = "pointdifformer"
+MODEL_ONLY_METHOD = "pointdifformer-model"  # the model's own estimate from the same run, unrefined
+# Scans excluded from runtime statistics: the first only encodes; the second is the first
+# registration, which pays one-off costs (lazy initialisation, allocator warm-up).
+WARMUP_SCANS = 2
+
+
+# ----------------------------------------------------------------------------------------------
+# Methods: one odometry step per scan, returning the scan's pose in the previous scan's frame.
+# ----------------------------------------------------------------------------------------------
+class OdometryMethod(Protocol):
+    name: str
+    cuda: bool
+
+    def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
+        """Relative motion (4, 4) of this scan (identity for the first); ScanError skips it."""
+
+
+class PipelineMethod:
+    """A Registrar run through the shared OdometryPipeline. Keeps the model's own estimate of
+    every kept scan (``model_relatives``), the ``pointdifformer-model`` row of the same run."""
+
+    def __init__(self, name: str, registrar: Registrar | None, config: PipelineConfig, cuda: bool = False):
+        self.name = name
+        self.cuda = cuda
+        self.pipeline = OdometryPipeline(registrar, config)
+        self.model_relatives: list[np.ndarray | None] = []
+        self.model_ms: list[float] = []
+
+    def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
+        result = self.pipeline.process(stamp, points, times)
+        if result.first and result.event is not None:  # replay disables resets; a reset would break the chain
+            raise ScanError(f"odometry reset: {result.event}")
+        self.model_relatives.append(np.eye(4) if result.first else result.model_relative)
+        self.model_ms.append(sum(result.timings_ms.get(k, 0.0) for k in ("preprocess", "encode", "register")))
+        return np.eye(4) if result.first else result.relative
+
+    def model_run(self, run: "MethodRun") -> "MethodRun":
+        """The model's own estimates on the frames ``run`` kept (the pipeline's where it gave none)."""
+        poses = [run.poses[0]]
+        for k in range(1, len(run.poses)):
+            rel = self.model_relatives[k]
+            poses.append(poses[-1] @ (rel if rel is not None else invert(run.poses[k - 1]) @ run.poses[k]))
+        return MethodRun(MODEL_ONLY_METHOD, list(run.indices), list(run.stamps), poses, list(self.model_ms),
+                         list(run.skipped), run.peak_mem_mb, run.gpu_peak_mem_mb)
+
+
+class ScanToMapMethod:
+    """KISS-ICP's or GenZ-ICP's own loop (scan-to-map, own preprocessing)."""
+
+    cuda = False
+
+    def __init__(self, name: str) -> None:
+        from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
+
+        self.name = name
+        self.odometry = ScanToMapOdometry(name)
+
+    def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
+        return self.odometry.step(points, times)
+
+
+def replay_pipeline_config(preprocess: PreprocessConfig | None = None, seed: int = 0,
+                           samplings: int = PipelineConfig.samplings, refinement: str = PipelineConfig.refinement,
+                           initial_guess: str = PipelineConfig.initial_guess) -> PipelineConfig:
+    """Offline replay never resets the chain: scans come in order, a gap is not a reason to lose
+    track (a skipped scan simply makes the next pair span two frames)."""
+    return PipelineConfig(preprocess=preprocess or PreprocessConfig(), seed=seed, samplings=samplings,
+                          max_time_gap=0.0, reset_on_backwards=False, refinement=refinement,
+                          initial_guess=initial_guess)
+
+
+@dataclass
+class MethodRun:
+    """What one method produced on one sequence."""
+
+    name: str
+    indices: list[int] = field(default_factory=list)  # reader indices of the frames it kept
+    stamps: list[float] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)  # world frame, anchored at the first GT pose
+    ms: list[float] = field(default_factory=list)  # per kept scan, wall time of the method's step
+    skipped: list[tuple[int, str]] = field(default_factory=list)
+    peak_mem_mb: float | None = None
+    gpu_peak_mem_mb: float | None = None
+
+
+def run_method(method: OdometryMethod, frames: Iterable[Frame], total: int | None = None,
+               perturbation: Perturbation = Perturbation(), seed: int = 0, first_index: int = 0,
+               progress: bool = True) -> tuple[MethodRun, list[np.ndarray]]:
+    """Run one method over frames. Returns its run and the ground-truth pose of every frame.
+
+    Frame i is perturbed with ``frame_rng(seed, first_index + i)``, so every method (and a run
+    with ``--start``) sees the same perturbed scan; knocks and dropped frames are seeded the same
+    way. Perturbation time is not counted.
+    """
+    from tqdm import tqdm
+
+    run = MethodRun(method.name)
+    gt: list[np.ndarray] = []
+    kept = None if total is None or perturbation.drop_frames <= 1 else set(
+        kept_frames(total, perturbation.drop_frames, seed).tolist())
+    bar = tqdm(frames, total=total, desc=f"{method.name:>20}", unit="scan", disable=not progress,
+               dynamic_ncols=True, leave=True, file=sys.stderr)
+    with metrics.PeakMemory(cuda=method.cuda) as memory:
+        for i, frame in enumerate(bar):
+            if frame.pose is None:
+                raise UserError(f"frame {first_index + i} (stamp {frame.stamp:.9f}) has no ground-truth pose")
+            pose = np.asarray(frame.pose, dtype=np.float64)
+            points, times = frame.points, frame.time
+            knock = perturbation.knocks.transform(seed, first_index + i) if perturbation.knocks else None
+            if knock is not None:  # the scan seen from the knocked frame; its ground truth follows
+                pose = pose @ knock
+                points = transform_points(invert(knock), np.asarray(points))
+            gt.append(pose)
+            if kept is not None and i not in kept:
+                continue
+            if perturbation.active:
+                points, keep = perturbation.apply(points, frame_rng(seed, first_index + i))
+                times = None if times is None else times[keep]
+            t0 = time.perf_counter()
+            try:
+                relative = method.step(frame.stamp, points, times)
+            except ScanError as exc:
+                run.skipped.append((i, str(exc)))
+                continue
+            run.ms.append((time.perf_counter() - t0) * 1e3)
+            pose = gt[i] if not run.poses else run.poses[-1] @ relative
+            run.indices.append(i)
+            run.stamps.append(float(frame.stamp))
+            run.poses.append(pose)
+    bar.close()
+    run.peak_mem_mb, run.gpu_peak_mem_mb = memory.peak_mb, memory.gpu_peak_mb
+    return run, gt
+
+
+def evaluate_run(run: MethodRun, gt: list[np.ndarray]) -> dict[str, object]:
+    """metrics.json object of one method: the issue's keys, then extras."""
+    if len(run.poses) < 2:
+        raise UserError(f"{run.name}: fewer than 2 usable scans ({len(run.skipped)} skipped: "
+                        f"{run.skipped[0][1] if run.skipped else 'none'})")
+    gt_kept = np.stack([gt[i] for i in run.indices])
+    est = np.stack(run.poses)
+    acc = metrics.evaluate(gt_kept, est)
+    # steady state; a run too short for that keeps its last (registering) scan
+    steady = np.asarray(run.ms[WARMUP_SCANS:] if len(run.ms) > WARMUP_SCANS else run.ms[-1:])
+    out: dict[str, object] = {k: None for k in metrics.METRIC_KEYS}
+    out.update(acc)
+    out.update(metrics.runtime_stats(steady, run.peak_mem_mb))
+    if run.gpu_peak_mem_mb is not None:
+        out["gpu_peak_mem_mb"] = run.gpu_peak_mem_mb
+    out["skipped"] = len(run.skipped)
+    if run.skipped:
+        out["skipped_frames"] = [{"frame": i, "reason": r} for i, r in run.skipped]
+    return out
+
+
+def pair_errors_of(run: MethodRun, gt: list[np.ndarray]) -> metrics.PairErrors:
+    gt_kept = np.stack([gt[i] for i in run.indices])
+    return metrics.pair_errors(metrics.relative_motions(np.stack(run.poses)), metrics.relative_motions(gt_kept))
+
+
+def run_all(names: list[str], make: Callable[[str], OdometryMethod], reader: SequenceReader,
+            perturbation: Perturbation, seed: int = 0, first_index: int = 0, progress: bool = True
+            ) -> tuple[dict[str, MethodRun], list[np.ndarray], dict[str, object]]:
+    """Every method over the one reader (read again per method, decoded once each time). Returns the
+    runs (with the model's own row after the pipeline's), ground truth and the pipeline's statistics."""
+    runs: dict[str, MethodRun] = {}
+    gt: list[np.ndarray] = []
+    stats: dict[str, object] = {}
+    for name in names:
+        method = make(name)
+        run, gt = run_method(method, reader, len(reader), perturbation, seed, first_index, progress)
+        runs[name] = run
+        if isinstance(method, PipelineMethod) and name == MODEL_METHOD:
+            method.pipeline.close()
+            stats = dataclasses.asdict(method.pipeline.stats)
+            if method.pipeline.config.refinement == "map" and method.pipeline.config.uses_model and run.poses:
+                runs[MODEL_ONLY_METHOD] = method.model_run(run)
+    ordered = {n: runs[n] for n in [MODEL_METHOD, MODEL_ONLY_METHOD, *names] if n in runs}
+    return ordered, gt, stats
+
+
+def add_pipeline_stats(result: dict[str, object], stats: dict[str, object]) -> None:
+    """metrics.json: the counts under ``pipeline``; the recovery's cost is a runtime key."""
+    counts = {k: v for k, v in stats.items() if k != "recovery_ms"}
+    recoveries = int(stats["recoveries"])  # type: ignore[arg-type]
+    result["pipeline"] = counts
+    result["recovery_ms_mean"] = float(stats["recovery_ms"]) / recoveries if recoveries else None  # type: ignore[arg-type]
