@@ -279,7 +279,7 @@ def test_node(case_dir, capfd, args, expected):
 ], ids=["unknown", "bool-as-text", "min-above-max", "zero-quaternion-extrinsic"])
 def test_node_settings(values, expected):
     from pointdifformer_ros.errors import UserError
-    from pointdifformer_ros.ros.node import NodeSettings
+    from pointdifformer_ros.ros.parameters import NodeSettings
 
     with pytest.raises(UserError) as err:
         NodeSettings.from_values(values)

@@ -81,7 +81,7 @@ def offline(sim_bag, model_path, model_points):
     """(stamps ns, LiDAR poses) from OdometryPipeline run directly on the bag: the replay path."""
     from pointdifformer_ros.datasets import open_sequence
     from pointdifformer_ros.model.runtime import load_registrar
-    from pointdifformer_ros.ros.node import NodeSettings
+    from pointdifformer_ros.ros.parameters import NodeSettings
     from pointdifformer_ros.odometry.pipeline import OdometryPipeline
 
     import torch

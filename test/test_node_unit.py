@@ -28,8 +28,9 @@ from pointdifformer_ros.ros import node as node_module  # noqa: E402
 from pointdifformer_ros.errors import ScanError, UserError  # noqa: E402
 from pointdifformer_ros.geometry import invert, make_pose, rotation_from_quaternion  # noqa: E402
 from pointdifformer_ros.preprocess import PreprocessConfig  # noqa: E402
-from pointdifformer_ros.ros.node import (PARAMETER_NAMES, PARAMETERS, LatestQueue, NodeSettings,  # noqa: E402
-                                     OdometryNode, _WarnLimiter)
+from pointdifformer_ros.ros.node import OdometryNode  # noqa: E402
+from pointdifformer_ros.ros.parameters import PARAMETER_NAMES, PARAMETERS, NodeSettings  # noqa: E402
+from pointdifformer_ros.ros.worker import LatestQueue, _WarnLimiter  # noqa: E402
 from pointdifformer_ros.registration import Registration  # noqa: E402
 from pointdifformer_ros.geometry import body_twist  # noqa: E402
 from pointdifformer_ros.ros.conversions import matrix_from_pose_msg, matrix_from_transform_msg, to_rclpy  # noqa: E402

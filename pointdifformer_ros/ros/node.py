@@ -33,24 +33,19 @@ HDL-64E scan is ~2 MB), so on one host best effort then loses many of them; use
 """
 from __future__ import annotations
 
-import math
 import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
-from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.time import Time as RosTime
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
@@ -58,290 +53,15 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.geometry import body_twist, invert, lidar_to_base, transform_covariance
-from pointdifformer_ros.odometry.pipeline import (INITIAL_GUESSES, MAX_SAMPLINGS, REFINEMENTS, OdometryPipeline,
-                                                  PipelineConfig, StepResult, covariance_from_quality)
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline
 from pointdifformer_ros.registration import Registrar
 from pointdifformer_ros.pointcloud2 import read_scan, stamp_to_ns
-from pointdifformer_ros.preprocess import PreprocessConfig
-from pointdifformer_ros.ros.conversions import (copy_stamp, extrinsic_from_list, matrix_from_transform_msg, pose_msg,
-                                                transform_msg, twist_msg)
+from pointdifformer_ros.ros.conversions import matrix_from_transform_msg
+from pointdifformer_ros.ros.messages import ScanOutputs, scan_outputs
+from pointdifformer_ros.ros.parameters import NodeSettings, declare_settings
+from pointdifformer_ros.ros.worker import LatestQueue, _percentile, _Stats, _WarnLimiter
 
 NODE_NAME = "pointdifformer"
-WARN_PERIOD_S = 5.0  # at most one warning per fault kind per this many seconds
-UNKNOWN_VARIANCE = 1e6  # twist variance of a chain's first scan: no motion observed yet
-_PRE = PreprocessConfig()
-_PIPE = PipelineConfig()
-
-# ----------------------------------------------------------------------------- parameters
-
-
-@dataclass(frozen=True)
-class ParamSpec:
-    """One node parameter: default (None = an unset double array), description, constraints."""
-
-    name: str
-    default: Any
-    description: str
-    choices: tuple[str, ...] = ()
-    int_range: tuple[int, int] | None = None
-    float_range: tuple[float, float] | None = None
-
-    def descriptor(self) -> ParameterDescriptor:
-        d = ParameterDescriptor(name=self.name, description=self.description, read_only=True)
-        if self.choices:
-            d.additional_constraints = "one of: " + ", ".join(self.choices)
-        if self.int_range is not None:
-            d.integer_range = [IntegerRange(from_value=self.int_range[0], to_value=self.int_range[1], step=1)]
-        if self.float_range is not None:
-            d.floating_point_range = [FloatingPointRange(from_value=float(self.float_range[0]),
-                                                         to_value=float(self.float_range[1]), step=0.0)]
-        if self.default is None:
-            d.type = ParameterType.PARAMETER_DOUBLE_ARRAY
-        return d
-
-
-PARAMETERS: tuple[ParamSpec, ...] = (
-    ParamSpec("model_path", "", "exported PointDifformer model (.pt2); empty = the shipped model"),
-    ParamSpec("device", "auto", "inference device; auto = cuda when available, else cpu",
-              choices=("cpu", "cuda", "auto")),
-    ParamSpec("num_points", _PRE.num_points, "points sampled per scan for the model", int_range=(16, 1 << 20)),
-    ParamSpec("min_range", _PRE.min_range, "drop returns closer than this (m)", float_range=(0.0, 1e4)),
-    ParamSpec("max_range", _PRE.max_range, "drop returns farther than this (m)", float_range=(0.0, 1e4)),
-    ParamSpec("voxel_size", _PRE.voxel_size, "voxel downsampling edge (m); 0 disables", float_range=(0.0, 100.0)),
-    ParamSpec("min_points", _PRE.min_points, "skip scans with fewer valid points after filtering",
-              int_range=(1, 1 << 20)),
-    ParamSpec("seed", _PIPE.seed, "point sampling seed (the same for every scan)", int_range=(0, 2**31 - 1)),
-    ParamSpec("samplings", _PIPE.samplings, "independent samplings per scan, registrations averaged (cost x K)",
-              int_range=(1, MAX_SAMPLINGS)),
-    ParamSpec("refinement", _PIPE.refinement, "map: the model's estimate refined against a local map (cm "
-              "precision); none: the model alone (the paper's mode)", choices=REFINEMENTS),
-    ParamSpec("initial_guess", _PIPE.initial_guess, "refinement's initial guesses: auto (model and constant "
-              "velocity, best fit wins), model, or velocity (no model pass; no recovery from knocks)",
-              choices=INITIAL_GUESSES),
-    ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
-    ParamSpec("base_frame", "base_link", "robot frame the odometry is expressed for"),
-    ParamSpec("lidar_frame", "", "LiDAR frame; empty = the cloud's header.frame_id"),
-    ParamSpec("base_to_lidar", None,
-              "pose of the LiDAR in base_frame, [x, y, z, qx, qy, qz, qw] (as a static TF base_frame -> "
-              "lidar_frame); unset = identity when the frames match, else looked up on TF"),
-    ParamSpec("publish_tf", True, "broadcast odom_frame -> base_frame on /tf (needs tf2_ros)"),
-    ParamSpec("invert_tf", False, "broadcast base_frame -> odom_frame instead (another node owns odom)"),
-    ParamSpec("qos_reliability", "best_effort",
-              "points subscription reliability; best_effort (SensorDataQoS) also accepts reliable publishers",
-              choices=("best_effort", "reliable")),
-    ParamSpec("queue_size", 2, "scans waiting for the worker; when full the oldest is dropped",
-              int_range=(1, 1000)),
-    ParamSpec("path_length", 1000, "poses kept in ~/path; 0 disables ~/path", int_range=(0, 1_000_000)),
-    ParamSpec("covariance_mode", "estimate", "estimate: the refinement's (Hessian, residual, candidate "
-              "spread; accumulated for ~/odometry); quality: from the per-pair score; constant",
-              choices=("estimate", "quality", "constant")),
-    ParamSpec("covariance_constant", 0.01, "diagonal pose variance when covariance_mode is constant",
-              float_range=(1e-12, 1e6)),
-    ParamSpec("max_time_gap", _PIPE.max_time_gap, "forward stamp gaps (s) up to this are bridged, a larger one "
-              "resets the chain; 0 disables",
-              float_range=(0.0, 1e6)),
-    ParamSpec("reset_on_backwards", _PIPE.reset_on_backwards,
-              "a stamp going backwards resets the chain (else that scan is skipped)"),
-    ParamSpec("diagnostics_period", 5.0, "seconds between /diagnostics messages and log summaries",
-              float_range=(0.1, 3600.0)),
-)
-PARAMETER_NAMES = tuple(p.name for p in PARAMETERS)
-
-
-@dataclass(frozen=True)
-class NodeSettings:
-    """Validated node configuration (see PARAMETERS for the meaning of each field)."""
-
-    model_path: str
-    device: str
-    preprocess: PreprocessConfig
-    seed: int
-    samplings: int
-    refinement: str
-    initial_guess: str
-    odom_frame: str
-    base_frame: str
-    lidar_frame: str
-    base_to_lidar: np.ndarray | None
-    publish_tf: bool
-    invert_tf: bool
-    qos_reliability: str
-    queue_size: int
-    path_length: int
-    covariance_mode: str
-    covariance_constant: float
-    max_time_gap: float
-    reset_on_backwards: bool
-    diagnostics_period: float
-
-    @property
-    def pipeline(self) -> PipelineConfig:
-        return PipelineConfig(preprocess=self.preprocess, seed=self.seed, samplings=self.samplings,
-                              max_time_gap=self.max_time_gap, reset_on_backwards=self.reset_on_backwards,
-                              refinement=self.refinement, initial_guess=self.initial_guess)
-
-    @classmethod
-    def from_values(cls, values: dict[str, Any]) -> "NodeSettings":
-        """Validate parameter values (name -> value; None for an unset base_to_lidar).
-
-        Raises UserError with one line naming the parameter.
-        """
-        specs = {p.name: p for p in PARAMETERS}
-        unknown = sorted(set(values) - set(specs))
-        if unknown:
-            raise UserError(f"unknown parameter(s): {', '.join(unknown)}")
-        v = {name: values.get(name, spec.default) for name, spec in specs.items()}
-        for name, spec in specs.items():
-            if spec.default is not None and not _has_type(v[name], type(spec.default)):
-                raise UserError(f"parameter {name} must be a {type(spec.default).__name__}, got {v[name]!r}")
-            if spec.choices and v[name] not in spec.choices:
-                raise UserError(f"parameter {name} must be one of {', '.join(spec.choices)}, got {v[name]!r}")
-            low, high = spec.float_range or spec.int_range or (None, None)
-            if low is not None and not (low <= v[name] <= high):
-                raise UserError(f"parameter {name} must be in [{low}, {high}], got {v[name]!r}")
-        for name in ("odom_frame", "base_frame"):
-            if not v[name].strip():
-                raise UserError(f"parameter {name} must not be empty")
-        for name in ("odom_frame", "base_frame", "lidar_frame"):
-            if v[name].startswith("/") or v[name] != v[name].strip():
-                raise UserError(f"parameter {name} = {v[name]!r}: tf2 frame ids have no leading '/' or spaces")
-        if v["odom_frame"] == v["base_frame"]:
-            raise UserError(f"parameters odom_frame and base_frame are both {v['odom_frame']!r}; they must differ")
-        try:
-            pre = PreprocessConfig(min_range=float(v["min_range"]), max_range=float(v["max_range"]),
-                                   voxel_size=float(v["voxel_size"]), num_points=int(v["num_points"]),
-                                   min_points=int(v["min_points"]))
-        except UserError as exc:
-            raise UserError(f"parameter {str(exc).removeprefix('preprocess.')}") from None
-        extrinsic = None if v["base_to_lidar"] is None else extrinsic_from_list(v["base_to_lidar"])
-        return cls(model_path=v["model_path"], device=v["device"], preprocess=pre, seed=int(v["seed"]),
-                   samplings=int(v["samplings"]), refinement=v["refinement"], initial_guess=v["initial_guess"],
-                   odom_frame=v["odom_frame"], base_frame=v["base_frame"], lidar_frame=v["lidar_frame"],
-                   base_to_lidar=extrinsic, publish_tf=bool(v["publish_tf"]), invert_tf=bool(v["invert_tf"]),
-                   qos_reliability=v["qos_reliability"], queue_size=int(v["queue_size"]),
-                   path_length=int(v["path_length"]), covariance_mode=v["covariance_mode"],
-                   covariance_constant=float(v["covariance_constant"]), max_time_gap=float(v["max_time_gap"]),
-                   reset_on_backwards=bool(v["reset_on_backwards"]),
-                   diagnostics_period=float(v["diagnostics_period"]))
-
-
-def _has_type(value: Any, expected: type) -> bool:
-    if expected is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if expected is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, expected)
-
-
-def declare_settings(node: Node) -> NodeSettings:
-    """Declare every parameter on ``node`` and return the validated settings (UserError if bad)."""
-    values: dict[str, Any] = {}
-    for spec in PARAMETERS:
-        default = Parameter.Type.DOUBLE_ARRAY if spec.default is None else spec.default
-        try:
-            node.declare_parameter(spec.name, default, spec.descriptor())
-            values[spec.name] = node.get_parameter(spec.name).value
-        except ParameterUninitializedException:
-            values[spec.name] = None  # an unset array (or "[]" in a params file)
-        except ParameterException as exc:
-            text = str(exc).split(": " + spec.name)[0]
-            if "of type 'INTEGER" in text and "expecting type 'DOUBLE" in text:
-                text += " (write it with a decimal point, e.g. 5.0 rather than 5)"
-            raise UserError(f"parameter {spec.name}: {text}") from None
-    if values["base_to_lidar"] is not None:
-        values["base_to_lidar"] = list(values["base_to_lidar"])
-        if not values["base_to_lidar"]:
-            values["base_to_lidar"] = None
-    return NodeSettings.from_values(values)
-
-
-# ----------------------------------------------------------------------------- queue and stats
-
-
-class LatestQueue:
-    """Bounded FIFO that keeps the newest items: putting into a full queue drops the oldest."""
-
-    def __init__(self, maxlen: int):
-        self._items: deque[Any] = deque()
-        self._maxlen = maxlen
-        self._cv = threading.Condition()
-        self._closed = False
-        self.dropped = 0
-
-    def put(self, item: Any) -> bool:
-        """Enqueue; returns False when an older item was dropped to make room."""
-        with self._cv:
-            dropped = len(self._items) >= self._maxlen
-            if dropped:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append(item)
-            self._cv.notify()
-            return not dropped
-
-    def get(self, timeout: float) -> Any | None:
-        """Oldest item, or None after ``timeout`` seconds or once closed."""
-        with self._cv:
-            if not self._items and not self._closed:
-                self._cv.wait(timeout)
-            return self._items.popleft() if self._items and not self._closed else None
-
-    def close(self) -> None:
-        with self._cv:
-            self._closed = True
-            self._cv.notify_all()
-
-    def __len__(self) -> int:
-        with self._cv:
-            return len(self._items)
-
-
-@dataclass
-class _Stats:
-    received: int = 0
-    published: int = 0
-    skipped: int = 0
-    resets: int = 0
-    latency_ms: list[float] = field(default_factory=list)  # callback -> published, this window
-    processing_ms: list[float] = field(default_factory=list)  # worker start -> published, this window
-
-
-class _WarnLimiter:
-    """At most one warning per key per period; the next one says how many were suppressed."""
-
-    def __init__(self, logger: Any, period: float = WARN_PERIOD_S, clock: Any = time.monotonic):
-        self._logger = logger
-        self._period = period
-        self._clock = clock
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def warn(self, key: str, message: str) -> None:
-        now = self._clock()
-        with self._lock:
-            if now - self._last.get(key, -math.inf) < self._period:
-                self._suppressed[key] = self._suppressed.get(key, 0) + 1
-                return
-            self._last[key] = now
-            count = self._suppressed.pop(key, 0)
-        suffix = f" ({count} similar warning(s) suppressed)" if count else ""
-        self._logger.warning(message + suffix)
-
-
-@dataclass
-class ScanOutputs:
-    """Everything published for one scan."""
-
-    odometry: Odometry
-    relative: PoseWithCovarianceStamped
-    transform: TransformStamped | None  # None when TF output is off
-    path: Path | None  # None when path_length is 0
-
-
-def _percentile(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q)) if values else 0.0
 
 
 # ----------------------------------------------------------------------------- node
@@ -510,7 +230,7 @@ class OdometryNode(Node):
                             f"the LiDAR direction {np.round(v[:, -1], 2).tolist()} (standard deviation "
                             f"{np.sqrt(w[-1]):.3f} m; a corridor or tunnel?); the covariance carries it")
         try:
-            outputs = self._outputs(msg, result, extrinsic)
+            outputs = scan_outputs(self.settings, msg.header.stamp, result, extrinsic, tf=self._tf_broadcaster is not None)
         except ScanError:
             # Overflow from an absurd motion: restart the chain rather than carry a non-finite pose.
             self.reset()
@@ -544,53 +264,6 @@ class OdometryNode(Node):
         self._extrinsics[lidar_frame] = extrinsic  # mounted sensor: looked up once
         self.get_logger().info(f"LiDAR extrinsic {s.base_frame} -> {lidar_frame} taken from TF")
         return extrinsic
-
-    def _outputs(self, msg: PointCloud2, result: StepResult, extrinsic: np.ndarray) -> ScanOutputs:
-        s = self.settings
-        pose = lidar_to_base(result.pose, extrinsic)
-        relative = lidar_to_base(result.relative, extrinsic)
-        if s.covariance_mode == "estimate":
-            covariance = transform_covariance(result.covariance, extrinsic)
-            pose_covariance = transform_covariance(result.pose_covariance, extrinsic)
-        else:
-            covariance = transform_covariance(
-                covariance_from_quality(result.quality, s.covariance_mode, s.covariance_constant), extrinsic)
-            pose_covariance = covariance
-        if result.first or result.dt is None:
-            linear, angular = np.zeros(3), np.zeros(3)
-            twist_covariance = np.eye(6) * UNKNOWN_VARIANCE
-        else:
-            dt = result.dt
-            with np.errstate(over="ignore", invalid="ignore"):  # caught by the finiteness check below
-                linear, angular = body_twist(relative, dt)
-                twist_covariance = covariance / (dt * dt)
-        for name, value in (("pose", pose), ("relative pose", relative), ("covariance", covariance),
-                            ("pose covariance", pose_covariance), ("twist", np.r_[linear, angular]),
-                            ("twist covariance", twist_covariance)):
-            if not np.all(np.isfinite(value)):
-                raise ScanError(f"non-finite {name}; odometry reset to keep NaN off the outputs")
-        stamp = copy_stamp(msg.header.stamp)
-        odom = Odometry(header=Header(stamp=stamp, frame_id=s.odom_frame), child_frame_id=s.base_frame)
-        odom.pose.pose = pose_msg(pose)
-        odom.pose.covariance = pose_covariance.reshape(-1)
-        odom.twist.twist = twist_msg(linear, angular)
-        odom.twist.covariance = twist_covariance.reshape(-1)
-        rel = PoseWithCovarianceStamped(header=Header(stamp=copy_stamp(msg.header.stamp), frame_id=s.base_frame))
-        rel.pose.pose = pose_msg(relative)
-        rel.pose.covariance = covariance.reshape(-1)
-        transform = None
-        if self._tf_broadcaster is not None:
-            transform = TransformStamped(header=Header(stamp=copy_stamp(msg.header.stamp)))
-            if s.invert_tf:
-                transform.header.frame_id, transform.child_frame_id = s.base_frame, s.odom_frame
-                transform.transform = transform_msg(invert(pose))
-            else:
-                transform.header.frame_id, transform.child_frame_id = s.odom_frame, s.base_frame
-                transform.transform = transform_msg(pose)
-        path = None
-        if s.path_length > 0:
-            path = Path(header=Header(stamp=copy_stamp(msg.header.stamp), frame_id=s.odom_frame))
-        return ScanOutputs(odometry=odom, relative=rel, transform=transform, path=path)
 
     def publish(self, outputs: ScanOutputs) -> None:
         self.relative_pub.publish(outputs.relative)

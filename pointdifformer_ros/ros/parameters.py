@@ -1,0 +1,191 @@
+"""The node's parameters: one declaration each (:data:`PARAMETERS`: name, default, meaning,
+constraints), from which the ROS declarations, :class:`NodeSettings` and its validation follow.
+``config/pointdifformer.yaml`` is the user-facing copy of the defaults (a test keeps them equal)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, make_dataclass
+from typing import Any, Callable
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.exceptions import ParameterException, ParameterUninitializedException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from pointdifformer_ros.errors import UserError
+from pointdifformer_ros.odometry.pipeline import INITIAL_GUESSES, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig
+from pointdifformer_ros.preprocess import PreprocessConfig
+from pointdifformer_ros.ros.conversions import extrinsic_from_list
+
+_PRE = PreprocessConfig()
+_PIPE = PipelineConfig()
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One node parameter: default (None = an unset double array), description, constraints."""
+
+    name: str
+    default: Any
+    description: str
+    choices: tuple[str, ...] = ()
+    int_range: tuple[int, int] | None = None
+    float_range: tuple[float, float] | None = None
+    convert: Callable[[Any], Any] | None = None  # value -> setting; default: the default's type
+
+    def setting(self, value: Any) -> Any:
+        """The validated value as NodeSettings holds it."""
+        if value is None:
+            return None
+        return self.convert(value) if self.convert is not None else type(self.default)(value)
+
+    def descriptor(self) -> ParameterDescriptor:
+        d = ParameterDescriptor(name=self.name, description=self.description, read_only=True)
+        if self.choices:
+            d.additional_constraints = "one of: " + ", ".join(self.choices)
+        if self.int_range is not None:
+            d.integer_range = [IntegerRange(from_value=self.int_range[0], to_value=self.int_range[1], step=1)]
+        if self.float_range is not None:
+            d.floating_point_range = [FloatingPointRange(from_value=float(self.float_range[0]),
+                                                         to_value=float(self.float_range[1]), step=0.0)]
+        if self.default is None:
+            d.type = ParameterType.PARAMETER_DOUBLE_ARRAY
+        return d
+
+
+PARAMETERS: tuple[ParamSpec, ...] = (
+    ParamSpec("model_path", "", "exported PointDifformer model (.pt2); empty = the shipped model"),
+    ParamSpec("device", "auto", "inference device; auto = cuda when available, else cpu",
+              choices=("cpu", "cuda", "auto")),
+    ParamSpec("num_points", _PRE.num_points, "points sampled per scan for the model", int_range=(16, 1 << 20)),
+    ParamSpec("min_range", _PRE.min_range, "drop returns closer than this (m)", float_range=(0.0, 1e4)),
+    ParamSpec("max_range", _PRE.max_range, "drop returns farther than this (m)", float_range=(0.0, 1e4)),
+    ParamSpec("voxel_size", _PRE.voxel_size, "voxel downsampling edge (m); 0 disables", float_range=(0.0, 100.0)),
+    ParamSpec("min_points", _PRE.min_points, "skip scans with fewer valid points after filtering",
+              int_range=(1, 1 << 20)),
+    ParamSpec("seed", _PIPE.seed, "point sampling seed (the same for every scan)", int_range=(0, 2**31 - 1)),
+    ParamSpec("samplings", _PIPE.samplings, "independent samplings per scan, registrations averaged (cost x K)",
+              int_range=(1, MAX_SAMPLINGS)),
+    ParamSpec("refinement", _PIPE.refinement, "map: the model's estimate refined against a local map (cm "
+              "precision); none: the model alone (the paper's mode)", choices=REFINEMENTS),
+    ParamSpec("initial_guess", _PIPE.initial_guess, "refinement's initial guesses: auto (model and constant "
+              "velocity, best fit wins), model, or velocity (no model pass; no recovery from knocks)",
+              choices=INITIAL_GUESSES),
+    ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
+    ParamSpec("base_frame", "base_link", "robot frame the odometry is expressed for"),
+    ParamSpec("lidar_frame", "", "LiDAR frame; empty = the cloud's header.frame_id"),
+    ParamSpec("base_to_lidar", None,
+              "pose of the LiDAR in base_frame, [x, y, z, qx, qy, qz, qw] (as a static TF base_frame -> "
+              "lidar_frame); unset = identity when the frames match, else looked up on TF",
+              convert=extrinsic_from_list),
+    ParamSpec("publish_tf", True, "broadcast odom_frame -> base_frame on /tf (needs tf2_ros)"),
+    ParamSpec("invert_tf", False, "broadcast base_frame -> odom_frame instead (another node owns odom)"),
+    ParamSpec("qos_reliability", "best_effort",
+              "points subscription reliability; best_effort (SensorDataQoS) also accepts reliable publishers",
+              choices=("best_effort", "reliable")),
+    ParamSpec("queue_size", 2, "scans waiting for the worker; when full the oldest is dropped",
+              int_range=(1, 1000)),
+    ParamSpec("path_length", 1000, "poses kept in ~/path; 0 disables ~/path", int_range=(0, 1_000_000)),
+    ParamSpec("covariance_mode", "estimate", "estimate: the refinement's (Hessian, residual, candidate "
+              "spread; accumulated for ~/odometry); quality: from the per-pair score; constant",
+              choices=("estimate", "quality", "constant")),
+    ParamSpec("covariance_constant", 0.01, "diagonal pose variance when covariance_mode is constant",
+              float_range=(1e-12, 1e6)),
+    ParamSpec("max_time_gap", _PIPE.max_time_gap, "forward stamp gaps (s) up to this are bridged, a larger one "
+              "resets the chain; 0 disables",
+              float_range=(0.0, 1e6)),
+    ParamSpec("reset_on_backwards", _PIPE.reset_on_backwards,
+              "a stamp going backwards resets the chain (else that scan is skipped)"),
+    ParamSpec("diagnostics_period", 5.0, "seconds between /diagnostics messages and log summaries",
+              float_range=(0.1, 3600.0)),
+)
+PARAMETER_NAMES = tuple(p.name for p in PARAMETERS)
+PREPROCESS_PARAMETERS = tuple(f.name for f in fields(PreprocessConfig) if f.name in PARAMETER_NAMES)
+
+
+def _settings_class() -> type:
+    """NodeSettings: one frozen field per entry of PARAMETERS, typed by its default."""
+    columns = [(p.name, Any if p.default is None else type(p.default)) for p in PARAMETERS]
+    cls = make_dataclass("NodeSettings", columns, bases=(_Settings,), frozen=True)
+    cls.__module__ = __name__
+    return cls
+
+
+class _Settings:
+    """Validated node configuration: one attribute per :data:`PARAMETERS` entry (its meaning is
+    there), ``base_to_lidar`` as a 4x4 matrix or None, plus the derived pipeline configuration."""
+
+    @property
+    def preprocess(self) -> PreprocessConfig:
+        return PreprocessConfig(**{name: getattr(self, name) for name in PREPROCESS_PARAMETERS})
+
+    @property
+    def pipeline(self) -> PipelineConfig:
+        return PipelineConfig(preprocess=self.preprocess, seed=self.seed, samplings=self.samplings,
+                              max_time_gap=self.max_time_gap, reset_on_backwards=self.reset_on_backwards,
+                              refinement=self.refinement, initial_guess=self.initial_guess)
+
+    @classmethod
+    def from_values(cls, values: dict[str, Any]) -> Any:
+        """Validate parameter values (name -> value; None for an unset base_to_lidar).
+
+        Raises UserError with one line naming the parameter.
+        """
+        specs = {p.name: p for p in PARAMETERS}
+        unknown = sorted(set(values) - set(specs))
+        if unknown:
+            raise UserError(f"unknown parameter(s): {', '.join(unknown)}")
+        v = {name: values.get(name, spec.default) for name, spec in specs.items()}
+        for name, spec in specs.items():
+            if spec.default is not None and not _has_type(v[name], type(spec.default)):
+                raise UserError(f"parameter {name} must be a {type(spec.default).__name__}, got {v[name]!r}")
+            if spec.choices and v[name] not in spec.choices:
+                raise UserError(f"parameter {name} must be one of {', '.join(spec.choices)}, got {v[name]!r}")
+            low, high = spec.float_range or spec.int_range or (None, None)
+            if low is not None and not (low <= v[name] <= high):
+                raise UserError(f"parameter {name} must be in [{low}, {high}], got {v[name]!r}")
+        for name in ("odom_frame", "base_frame"):
+            if not v[name].strip():
+                raise UserError(f"parameter {name} must not be empty")
+        for name in ("odom_frame", "base_frame", "lidar_frame"):
+            if v[name].startswith("/") or v[name] != v[name].strip():
+                raise UserError(f"parameter {name} = {v[name]!r}: tf2 frame ids have no leading '/' or spaces")
+        if v["odom_frame"] == v["base_frame"]:
+            raise UserError(f"parameters odom_frame and base_frame are both {v['odom_frame']!r}; they must differ")
+        try:
+            PreprocessConfig(**{name: specs[name].setting(v[name]) for name in PREPROCESS_PARAMETERS})
+        except UserError as exc:
+            raise UserError(f"parameter {str(exc).removeprefix('preprocess.')}") from None
+        return cls(**{name: spec.setting(v[name]) for name, spec in specs.items()})
+
+
+NodeSettings = _settings_class()
+
+
+def _has_type(value: Any, expected: type) -> bool:
+    if expected is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if expected is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, expected)
+
+
+def declare_settings(node: Node) -> NodeSettings:
+    """Declare every parameter on ``node`` and return the validated settings (UserError if bad)."""
+    values: dict[str, Any] = {}
+    for spec in PARAMETERS:
+        default = Parameter.Type.DOUBLE_ARRAY if spec.default is None else spec.default
+        try:
+            node.declare_parameter(spec.name, default, spec.descriptor())
+            values[spec.name] = node.get_parameter(spec.name).value
+        except ParameterUninitializedException:
+            values[spec.name] = None  # an unset array (or "[]" in a params file)
+        except ParameterException as exc:
+            text = str(exc).split(": " + spec.name)[0]
+            if "of type 'INTEGER" in text and "expecting type 'DOUBLE" in text:
+                text += " (write it with a decimal point, e.g. 5.0 rather than 5)"
+            raise UserError(f"parameter {spec.name}: {text}") from None
+    if values["base_to_lidar"] is not None:
+        values["base_to_lidar"] = list(values["base_to_lidar"])
+        if not values["base_to_lidar"]:
+            values["base_to_lidar"] = None
+    return NodeSettings.from_values(values)
