@@ -14,7 +14,7 @@ from pointdifformer_ros.model.modules.attention import SelfAttentionHKS, merge_h
 from pointdifformer_ros.model.modules.correspondence import attention_correspondences, num_selected
 from pointdifformer_ros.model.modules.edgeconv import EdgeConv, gather_neighbours, knn_indices
 from pointdifformer_ros.model.modules.ode import EdgeConvField, FeatureField, GraphODE, fixed_grid_odeint
-from pointdifformer_ros.model.modules.svd import weighted_procrustes
+from pointdifformer_ros.model.modules.procrustes import weighted_procrustes
 
 
 def _rigid(seed: int, angle_deg: float = 40.0) -> tuple[torch.Tensor, torch.Tensor]:

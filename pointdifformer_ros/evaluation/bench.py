@@ -133,7 +133,7 @@ def eager_split(config: dict[str, Any], n: int, device: str, repeats: int, preci
     from pointdifformer_ros.model.config import ModelConfig
     from pointdifformer_ros.model.export import with_precision
     from pointdifformer_ros.model.modules.correspondence import attention_correspondences
-    from pointdifformer_ros.model.modules.svd import weighted_procrustes
+    from pointdifformer_ros.model.modules.procrustes import weighted_procrustes
     from pointdifformer_ros.model.pointdifformer import PointDifformer
 
     cfg = ModelConfig.from_dict({**config, "num_points": n})

@@ -39,8 +39,8 @@ def format_table(results: dict[str, dict[str, object]], title: str = "") -> str:
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
     line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
     name0 = next(iter(results), "")
-    legend = ("t/r: relative translation (cm) / rotation (deg) error per pair, per component as in the paper; "
-              "RTE/RRE: norms (cm / deg geodesic), MAE; RR: registration recall (%) at 5 deg & 2 m and 1 deg & 0.3 m; "
+    legend = ("t/r: relative translation (cm) / rotation (deg) error per pair, per component as in the paper "
+              "(rte_*, rre_*); RTE/RRE: its norms, MAE (rte_norm_*: cm, rre_geodesic_*: deg); RR: registration recall (%) at 5 deg & 2 m and 1 deg & 0.3 m; "
               "t_rel (%) / r_rel (deg/100 m): KITTI devkit, 100-800 m segments; ATE (m) after SE(3) alignment; "
               f"ms/p95/Hz: steady-state runtime per scan; MB: peak RSS; x time: runtime relative to {name0}")
     parts = ([title] if title else []) + [line(header), line(["-" * w for w in widths])] + [line(r) for r in rows]

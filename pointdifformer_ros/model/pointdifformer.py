@@ -18,7 +18,7 @@ from pointdifformer_ros.model.modules.attention import CrossAttention, SelfAtten
 from pointdifformer_ros.model.modules.correspondence import CorrespondenceWeights, attention_correspondences
 from pointdifformer_ros.model.modules.edgeconv import EdgeConv, PointwiseLinear, knn_indices
 from pointdifformer_ros.model.modules.ode import EdgeConvField, FeatureField, GraphODE
-from pointdifformer_ros.model.modules.svd import weighted_procrustes
+from pointdifformer_ros.model.modules.procrustes import weighted_procrustes
 
 Encoded = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 
