@@ -20,6 +20,8 @@ class Registration:
 class Registrar(Protocol):
     """What the pipeline needs from a model: per-scan encoding and pairwise registration."""
 
+    num_points: int | None  # points per preprocessed scan it was built for (a model's N); None: any
+
     def encode(self, points: np.ndarray) -> object:
         """Encode one preprocessed scan, (N, 3) float32, into cached features."""
 

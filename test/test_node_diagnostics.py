@@ -28,6 +28,8 @@ SEC = 1_000_000_000
 class StillRegistrar:
     """Test double: every pair registers as no motion, quality 0.9."""
 
+    num_points = None
+
     def encode(self, points: np.ndarray) -> int:
         return len(points)
 

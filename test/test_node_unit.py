@@ -50,6 +50,8 @@ class ScriptedRegistrar:
     return valid=False. ``pairs`` records (previous id, current id) of every call.
     """
 
+    num_points = None  # any count, unless a test sets what an exported model reports
+
     def __init__(self, relatives=None, quality: float = 0.8, fail_on=(), invalid_on=(), delay: float = 0.0):
         self.relatives = list(relatives or [])
         self.quality = quality

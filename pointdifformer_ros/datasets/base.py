@@ -36,6 +36,10 @@ class SequenceReader(Protocol):
 
     name: str
 
+    @property
+    def has_ground_truth(self) -> bool:
+        """Whether the frames carry ground-truth poses."""
+
     def __len__(self) -> int: ...
 
     def __iter__(self) -> Iterator[Frame]: ...

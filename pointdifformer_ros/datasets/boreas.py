@@ -168,6 +168,10 @@ class BoreasSequence:
                                 f"({len(table.stamps_us)} poses, {len(self.bins)} scans selected)")
             self.poses = table.poses[idx]
 
+    @property
+    def has_ground_truth(self) -> bool:
+        return self.poses is not None
+
     def __len__(self) -> int:
         return len(self.bins)
 

@@ -123,6 +123,10 @@ class KittiSequence:
         self.stamps = stamps[sel]
         self.poses = None if poses is None else poses[sel]
 
+    @property
+    def has_ground_truth(self) -> bool:
+        return self.poses is not None
+
     def __len__(self) -> int:
         return self.count
 

@@ -63,6 +63,7 @@ class SmallGicpRegistrar:
     scan; ``register`` aligns the current scan to the previous one."""
 
     name = "icp"
+    num_points = None  # any count
 
     def __init__(self, config: IcpConfig = IcpConfig()):
         import small_gicp  # optional dependency: imported only when the baseline is chosen

@@ -20,7 +20,7 @@ import argparse
 import dataclasses
 import math
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 from pointdifformer_ros.atomic import check_output_dir
 from pointdifformer_ros.datasets.base import SequenceReader
@@ -34,8 +34,10 @@ from pointdifformer_ros.evaluation.runner import (MODEL_METHOD, MODEL_ONLY_METHO
 from pointdifformer_ros.odometry.pipeline import INITIAL_GUESSES, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig
 from pointdifformer_ros.optional import require
 from pointdifformer_ros.preprocess import PreprocessConfig
-from pointdifformer_ros.registration import Registrar
 from pointdifformer_ros.simulator import demo
+
+if TYPE_CHECKING:  # torch is imported only when a model runs
+    from pointdifformer_ros.model.runtime import ModelRegistrar
 
 __all__ = ["MODEL_METHOD", "MODEL_ONLY_METHOD", "MethodRun", "PipelineMethod", "ScanToMapMethod", "add_arguments",
            "evaluate_run", "format_table", "format_robustness_table", "run", "run_method", "trajectory_filenames"]
@@ -166,13 +168,13 @@ def _open_input(args: argparse.Namespace) -> tuple[Callable[[], SequenceReader],
         return open_sequence(path, start=args.start, limit=args.limit, **options)  # type: ignore[arg-type]
 
     reader = factory()
-    if getattr(reader, "has_ground_truth", True) is False or getattr(reader, "poses", True) is None:
+    if not reader.has_ground_truth:
         hint = " (pass --gt-topic or --gt-file)" if kind == "bag" else ""
         raise UserError(f"{path} has no ground truth{hint}; replay evaluates against it")
     if len(reader) < 2:
         raise UserError(f"{path} has {len(reader)} scan(s) in the chosen range; replay needs at least 2")
     name = (f"demo {demo.DEMO_SIM['preset']} {demo.DEMO_SIM['sensor']} seed {demo.DEMO_SIM['seed']}" if kind == "demo"
-            else getattr(reader, "name", path.name))
+            else reader.name)
     info = {"path": str(path), "kind": kind, "name": name, "frames": len(reader),
             "start": args.start, "limit": args.limit,
             **{k: (None if v is None else str(v)) for k, v in options.items()}}
@@ -198,24 +200,16 @@ def _method_names(args: argparse.Namespace) -> list[str]:
     return names
 
 
-def model_preprocess(registrar: object) -> PreprocessConfig:
-    """The preprocessing a model expects (its artifact's metadata), else the defaults."""
-    return getattr(registrar, "preprocess", None) or PreprocessConfig()
-
-
 def _load_model(args: argparse.Namespace, cpu_threads: int | None = None
-                ) -> tuple[Registrar, PreprocessConfig, dict[str, object]]:
+                ) -> tuple[ModelRegistrar, PreprocessConfig, dict[str, object]]:
+    """The model and the preprocessing it owns (its artifact's metadata), and metrics.json's ``model``."""
     from pointdifformer_ros.model.runtime import load_registrar
 
     registrar = load_registrar(args.model, args.device, cpu_threads=cpu_threads)
-    preprocess = model_preprocess(registrar)
-    info: dict[str, object] = {"path": str(getattr(registrar, "path", args.model or "shipped")),
-                               "device": getattr(registrar, "device", args.device),
-                               "preprocess": dataclasses.asdict(preprocess)}
-    meta = getattr(registrar, "metadata", None)
-    if isinstance(meta, dict):
-        info["metadata"] = meta
-    return registrar, preprocess, info
+    info: dict[str, object] = {"path": str(registrar.path), "device": registrar.device,
+                               "preprocess": dataclasses.asdict(registrar.preprocess),
+                               "metadata": registrar.metadata}
+    return registrar, registrar.preprocess, info
 
 
 def _check_out(args: argparse.Namespace) -> Path | None:
@@ -238,7 +232,7 @@ def run(args: argparse.Namespace) -> int:
         model_info.update(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess)
     factory, input_info = _open_input(args)
     reader = factory()
-    cuda = str(getattr(registrar, "device", args.device)).startswith("cuda")
+    cuda = (args.device if registrar is None else registrar.device).startswith("cuda")
 
     def make(name: str) -> OdometryMethod:
         if name == MODEL_METHOD:

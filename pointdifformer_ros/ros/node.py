@@ -87,7 +87,7 @@ class OdometryNode(Node):
             registrar, model = self._load_model(s)
         else:
             self.device, model = "cpu", f"a given {type(registrar).__name__}"
-        expected = getattr(registrar, "num_points", None)  # an exported model has a fixed N
+        expected = None if registrar is None else registrar.num_points  # an exported model has a fixed N
         if expected is not None and int(expected) != s.preprocess.num_points:
             raise UserError(f"parameter num_points is {s.preprocess.num_points} but the model expects {expected} "
                             f"points per scan: set num_points to {expected}")
