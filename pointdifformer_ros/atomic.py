@@ -6,12 +6,16 @@ replaced only when it has the marker: ``--overwrite`` never deletes anything the
 """
 from __future__ import annotations
 
+import json
+import math
 import os
 import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import BinaryIO, Callable, Iterator
+from typing import Any, BinaryIO, Callable, Iterator
+
+import numpy as np
 
 from pointdifformer_ros.errors import UserError
 
@@ -49,6 +53,39 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     return atomic_write(path, lambda fh: fh.write(text.encode("utf-8")))
+
+
+def jsonable(value: Any, unknown: str = "str") -> Any:
+    """Plain-JSON copy: numpy scalars and arrays -> Python, NaN/Inf -> None, tuples -> lists, keys -> str.
+    Anything else becomes its ``str`` (``unknown="str"``) or is left out (``unknown="drop"``, arrays too:
+    a checkpoint's summary keeps its numbers, not its RNG states)."""
+    drop = unknown == "drop"
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {str(k): c for k, c in ((k, clean(x)) for k, x in v.items()) if c is not _DROP}
+        if isinstance(v, (list, tuple)):
+            return [c for c in (clean(x) for x in v) if c is not _DROP]
+        if isinstance(v, np.integer):
+            return int(v)
+        if isinstance(v, (float, np.floating)):
+            return float(v) if math.isfinite(v) else None
+        if isinstance(v, np.ndarray):
+            return _DROP if drop else clean(v.tolist())
+        if v is None or isinstance(v, (str, int, bool)):
+            return v
+        return _DROP if drop else str(v)
+
+    out = clean(value)
+    return None if out is _DROP else out
+
+
+_DROP = object()
+
+
+def atomic_write_json(path: str | os.PathLike, doc: Any) -> Path:
+    """``path`` as indented strict JSON of :func:`jsonable` ``(doc)`` (no NaN), written atomically."""
+    return atomic_write_text(path, json.dumps(jsonable(doc), indent=2, allow_nan=False) + "\n")
 
 
 def check_output_dir(path: str | os.PathLike, overwrite: bool = False) -> Path:

@@ -38,7 +38,7 @@ INTENSITY_NAMES = ("intensity", "reflectivity", "i")
 RING_NAMES = ("ring",)
 TIME_NAMES = ("time", "t", "timestamp")
 
-_NS_PER_S = 1_000_000_000
+NS_PER_S = 1_000_000_000
 
 
 # --------------------------------------------------------------------------- stamps
@@ -46,7 +46,12 @@ _NS_PER_S = 1_000_000_000
 
 def stamp_to_ns(stamp: Any) -> int:
     """Integer nanoseconds of a builtin_interfaces/Time (``sec``, ``nanosec``)."""
-    return int(stamp.sec) * _NS_PER_S + int(stamp.nanosec)
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
+
+
+def ns_to_stamp_parts(ns: int) -> tuple[int, int]:
+    """(sec, nanosec) of integer nanoseconds: the inverse of :func:`stamp_to_ns`."""
+    return int(ns) // NS_PER_S, int(ns) % NS_PER_S
 
 
 def stamp_to_sec(stamp: Any) -> float:
@@ -60,9 +65,9 @@ def sec_to_stamp_parts(sec: float) -> tuple[int, int]:
         raise ValueError(f"stamp must be a finite, non-negative number of seconds, got {sec!r}")
     whole = math.floor(sec)
     # sec - floor(sec) is exact in binary floating point, so only the fraction is rounded.
-    nanosec = round((sec - whole) * _NS_PER_S)
-    if nanosec >= _NS_PER_S:
-        whole, nanosec = whole + 1, nanosec - _NS_PER_S
+    nanosec = round((sec - whole) * NS_PER_S)
+    if nanosec >= NS_PER_S:
+        whole, nanosec = whole + 1, nanosec - NS_PER_S
     return int(whole), int(nanosec)
 
 
@@ -237,16 +242,16 @@ def relative_time(values: np.ndarray, stamp_ns: int) -> np.ndarray:
     finite = sample[np.isfinite(sample)]
     if finite.size == 0:
         return values.astype(np.float64)
-    stamp_s = stamp_ns / _NS_PER_S
+    stamp_s = stamp_ns / NS_PER_S
     middle = float(np.median(finite))
     for ticks in _TICKS_PER_S:
         approx = middle / ticks
         offset = abs(approx - stamp_s)
         if offset <= _ABSOLUTE_TOLERANCE_S and offset < 0.5 * abs(approx):
-            ns_per_tick = _NS_PER_S // ticks
+            ns_per_tick = NS_PER_S // ticks
             if values.dtype.kind in "iu":
                 as_ns = values.astype(np.int64) * np.int64(ns_per_tick)
-                return (as_ns - np.int64(stamp_ns)) / _NS_PER_S
+                return (as_ns - np.int64(stamp_ns)) / NS_PER_S
             # Subtract the stamp's whole ticks first (exact for floats this size), then the rest.
             whole, rest_ns = divmod(stamp_ns, ns_per_tick)
             return ((values.astype(np.float64) - whole) - rest_ns / ns_per_tick) / ticks
@@ -284,7 +289,7 @@ def read_scan(msg: Any, stamp: float | None = None) -> ScanFields:
         stamp_ns = stamp_to_ns(msg.header.stamp)
     else:
         whole, nanosec = sec_to_stamp_parts(stamp)
-        stamp_ns = whole * _NS_PER_S + nanosec
+        stamp_ns = whole * NS_PER_S + nanosec
     mask = _finite_mask({axis: cols[axis] for axis in ("x", "y", "z")}, 1)
     if mask is not None and mask.all():
         mask = None
@@ -298,7 +303,7 @@ def read_scan(msg: Any, stamp: float | None = None) -> ScanFields:
     intensity = None if intensity_name is None else pick(cols[intensity_name]).astype(np.float32)
     ring = None if ring_name is None else pick(cols[ring_name]).astype(np.uint16)
     time = None if time_name is None else relative_time(pick(cols[time_name]), stamp_ns)
-    return ScanFields(xyz=xyz, intensity=intensity, ring=ring, time=time, stamp=stamp_ns / _NS_PER_S)
+    return ScanFields(xyz=xyz, intensity=intensity, ring=ring, time=time, stamp=stamp_ns / NS_PER_S)
 
 
 # --------------------------------------------------------------------------- writing

@@ -7,7 +7,8 @@ import pytest
 from pointdifformer_ros.evaluation import metrics
 from pointdifformer_ros.evaluation.baselines import IcpConfig, ScanToMapOdometry, SmallGicpRegistrar, icp_pipeline_config
 from pointdifformer_ros.errors import ScanError
-from pointdifformer_ros.geometry import make_pose, relative
+from pointdifformer_ros.geometry import make_pose
+from pose_helpers import relative
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline
 from pointdifformer_ros.preprocess import PreprocessConfig
 from test_replay_world import make_frames

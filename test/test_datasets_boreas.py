@@ -118,7 +118,7 @@ def test_devkit_convention_on_real_trajectory(trajectories_root):
     """README self-check: ENU velocity seen from the LiDAR points along one fixed direction."""
     seqdir = trajectories_root / "boreas" / "boreas-2021-08-05-13-34"
     table = boreas.read_applanix(seqdir / "lidar_poses.csv")
-    stamps, poses = boreas.read_lidar_poses(seqdir / "lidar_poses.csv")
+    stamps, poses = boreas.read_timed_lidar_poses(seqdir / "lidar_poses.csv")
     assert len(stamps) == 10_790 and np.array_equal(poses, table.poses)
     assert np.all(np.diff(stamps) > 0.09) and np.all(np.diff(stamps) < 0.11)
 

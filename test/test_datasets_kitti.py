@@ -11,7 +11,7 @@ from pointdifformer_ros import cli
 from pointdifformer_ros.datasets import kitti, open_sequence
 from pointdifformer_ros.datasets.base import Frame
 from pointdifformer_ros.errors import UserError
-from pointdifformer_ros.geometry import is_rigid, relative
+from pose_helpers import is_rigid, relative
 
 
 def test_reader_on_real_frames(kitti_root):

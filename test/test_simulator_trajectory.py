@@ -7,7 +7,8 @@ from scipy.spatial.transform import Rotation
 
 from pointdifformer_ros.datasets import kitti
 from pointdifformer_ros.errors import UserError
-from pointdifformer_ros.geometry import invert, is_rigid, rotation_angle
+from pointdifformer_ros.geometry import invert
+from pose_helpers import is_rigid, rotation_angle
 from pointdifformer_ros.simulator.presets import PRESETS
 from pointdifformer_ros.simulator.road import Road
 from pointdifformer_ros.simulator.trajectory import Trajectory, file_trajectory, parse_trajectory_spec, \

@@ -25,6 +25,7 @@ from pointdifformer_ros.datasets.kitti import slice_range
 from pointdifformer_ros.datasets.poses import read_pose_file
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.geometry import rotation_from_quaternion
+from pointdifformer_ros.pointcloud2 import NS_PER_S, stamp_to_ns
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 GT_TYPES = (
@@ -34,7 +35,7 @@ GT_TYPES = (
     "geometry_msgs/msg/TransformStamped",
 )
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
-_NS = 1_000_000_000
+_NS = NS_PER_S
 
 
 def is_bag(path: Path) -> bool:
@@ -64,7 +65,7 @@ def open_reader(path: Path) -> Any:
 
 
 def header_ns(msg: Any) -> int:
-    return int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
+    return stamp_to_ns(msg.header.stamp)
 
 
 def pose_of(msg: Any, msgtype: str) -> np.ndarray:

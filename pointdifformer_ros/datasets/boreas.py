@@ -90,7 +90,7 @@ def read_applanix(csv_path: str | os.PathLike) -> BoreasPoses:
     return BoreasPoses(stamps.astype(np.int64), poses, velocity)
 
 
-def read_lidar_poses(csv_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+def read_timed_lidar_poses(csv_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """LiDAR poses from a Boreas lidar_poses.csv -> (stamps in seconds (M,), poses (M, 4, 4) in ENU)."""
     table = read_applanix(csv_path)
     return table.stamps_us / 1e6, table.poses

@@ -19,9 +19,10 @@ from pointdifformer_ros.datasets.bag import default_typestore
 from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC, LIDAR_FRAME, POINTS_TOPIC, WORLD_FRAME, Frame
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.geometry import quaternion_xyzw
+from pointdifformer_ros.pointcloud2 import NS_PER_S, ns_to_stamp_parts
 
 STORAGES = ("mcap", "sqlite3")
-_NS = 1_000_000_000
+_NS = NS_PER_S
 
 
 def stamp_ns(stamp: float) -> int:
@@ -52,7 +53,8 @@ class _Messages:
         self.world_frame = world_frame
 
     def header(self, ns: int, frame_id: str) -> Any:
-        return self.Header(stamp=self.Time(sec=ns // _NS, nanosec=ns % _NS), frame_id=frame_id)
+        sec, nanosec = ns_to_stamp_parts(ns)
+        return self.Header(stamp=self.Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
 
     def cloud(self, frame: Frame, ns: int) -> bytes:
         from pointdifformer_ros.pointcloud2 import create_cloud

@@ -2,36 +2,13 @@
 written into a staging folder and moved into place whole."""
 from __future__ import annotations
 
-import json
-import math
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from pointdifformer_ros.atomic import staged_directory
+from pointdifformer_ros.atomic import atomic_write_json, staged_directory
 from pointdifformer_ros.evaluation.runner import MODEL_METHOD, MethodRun, pair_errors_of
-
-
-def _jsonable(value: object) -> object:
-    """Plain-JSON copy: numpy scalars -> Python, NaN/Inf -> None, tuples -> lists."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if value is None or isinstance(value, (str, int, bool)):
-        return value
-    return str(value)
-
-
-def _write_json(path: Path, doc: dict[str, object]) -> None:
-    path.write_text(json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n")
 
 
 def _atomic_dir(out: Path, fill: Callable[[Path], None]) -> None:
@@ -43,7 +20,7 @@ def _atomic_dir(out: Path, fill: Callable[[Path], None]) -> None:
 
 def write_robustness(out: Path, doc: dict[str, object]) -> None:
     """``out``/robustness.json, the sweep of every level."""
-    _atomic_dir(out, lambda tmp: _write_json(tmp / "robustness.json", doc))
+    _atomic_dir(out, lambda tmp: atomic_write_json(tmp / "robustness.json", doc))
 
 
 def trajectory_filenames(method: str) -> tuple[str, str]:
@@ -69,7 +46,7 @@ def write_outputs(out: Path, doc: dict[str, object], runs: dict[str, MethodRun],
         stamp_of = {i: s for r in runs.values() for i, s in zip(r.indices, r.stamps)}
         write_tum(tmp / "gt_trajectory_tum.txt", np.array([stamp_of[i] for i in kept]), np.stack([gt[i] for i in kept]))
         write_kitti_poses(tmp / "gt_trajectory_kitti.txt", np.stack([gt[i] for i in kept]))
-        _write_json(tmp / "metrics.json", doc)
+        atomic_write_json(tmp / "metrics.json", doc)
         errors = {n: pair_errors_of(r, gt) for n, r in runs.items()}
         frames = {n: np.asarray(r.indices[1:]) + first for n, r in runs.items()}
         gt_all = np.stack(gt)

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 import pointdifformer_ros
+from pointdifformer_ros.atomic import jsonable
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.model.artifact import write_artifact
 from pointdifformer_ros.model.pointdifformer import PointDifformer
@@ -125,28 +126,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "~3x faster attention on CPUs with AMX/AVX512-BF16, picked there at load time)")
 
 
-def _json_only(value: Any) -> Any:
-    """The JSON-representable part of a checkpoint's summary (tensors such as RNG states are dropped)."""
-    if isinstance(value, dict):
-        kept = {str(k): _json_only(v) for k, v in value.items()}
-        return {k: v for k, v in kept.items() if v is not _DROP}
-    if isinstance(value, (list, tuple)):
-        return [v for v in (_json_only(v) for v in value) if v is not _DROP]
-    if value is None or isinstance(value, (str, bool, int, float)):
-        return value
-    return _DROP
-
-
-_DROP = object()
-
-
 def run(args: argparse.Namespace) -> int:
     from pointdifformer_ros.model.checkpoint import build_from_checkpoint, load_checkpoint
 
     ckpt = load_checkpoint(args.checkpoint)
     model, _ = build_from_checkpoint(ckpt)
-    training = _json_only({"checkpoint": Path(args.checkpoint).name, "epoch": ckpt.get("epoch"),
-                           "step": ckpt.get("step"), **(ckpt.get("extra") or {})})
+    training = jsonable({"checkpoint": Path(args.checkpoint).name, "epoch": ckpt.get("epoch"),
+                           "step": ckpt.get("step"), **(ckpt.get("extra") or {})}, unknown="drop")
     precisions = ("float32",) if args.no_bfloat16 else ("float32", "bfloat16")
     path = export_model(model, args.out, args.num_points, training=training, precisions=precisions)
     print(f"wrote {path} (N={args.num_points or model.config.num_points}, programs {'+'.join(precisions)}, "

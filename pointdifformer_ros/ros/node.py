@@ -55,7 +55,7 @@ from std_srvs.srv import Trigger
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline
 from pointdifformer_ros.registration import Registrar
-from pointdifformer_ros.pointcloud2 import read_scan, stamp_to_ns
+from pointdifformer_ros.pointcloud2 import NS_PER_S, read_scan, stamp_to_ns
 from pointdifformer_ros.ros.conversions import matrix_from_transform_msg
 from pointdifformer_ros.ros.messages import ScanOutputs, scan_outputs
 from pointdifformer_ros.ros.parameters import NodeSettings, declare_settings
@@ -216,7 +216,7 @@ class OdometryNode(Node):
         extrinsic = self.extrinsic(lidar_frame)
         scan = read_scan(msg)
         stamp_ns = stamp_to_ns(msg.header.stamp)
-        result = self.pipeline.process(stamp_ns / 1_000_000_000, scan.xyz, scan.time)  # as the bag reader
+        result = self.pipeline.process(stamp_ns / NS_PER_S, scan.xyz, scan.time)  # as the bag reader
         if result.event and result.first:
             self._warn.warn("chain", result.event)
             self._path.clear()

@@ -19,6 +19,7 @@ from typing import Any
 
 from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC
 from pointdifformer_ros.errors import UserError
+from pointdifformer_ros.pointcloud2 import ns_to_stamp_parts
 
 SETTLE_S = 0.3  # after a subscriber matches, let its side of discovery finish too
 ACK_WAIT_S = 1.0  # at the end, wait at most this long for reliable readers' acknowledgements
@@ -147,7 +148,8 @@ class _Player:
         if self.clock_pub is not None:
             from builtin_interfaces.msg import Time
 
-            self.clock_pub.publish(self._clock_cls(clock=Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)))
+            sec, nanosec = ns_to_stamp_parts(ns)
+            self.clock_pub.publish(self._clock_cls(clock=Time(sec=sec, nanosec=nanosec)))
 
     def sleep_until(self, wall: float, bag_ns_at: Any, until_ns: int) -> None:
         """Sleep until monotonic time ``wall`` (bag time ``until_ns``); /clock ticks meanwhile."""

@@ -229,7 +229,7 @@ def file_trajectory(kind: str, name: str, start: int, frames: int,
         path = base / "trajectories" / "boreas" / name / "lidar_poses.csv"
         if not path.is_file():
             raise UserError(f"{path} not found (Boreas trajectory {name}; set --data-root or ${DATA_ENV})")
-        times, poses = boreas.read_lidar_poses(path)
+        times, poses = boreas.read_timed_lidar_poses(path)
     else:
         raise UserError(f"unknown trajectory kind {kind!r}")
     return _segment(times, poses, start, frames, f"{kind}:{name}")

@@ -46,7 +46,7 @@ CACHE_FORMAT = 2
 # ---------------------------------------------------------------- sources
 
 
-def open_reader(spec: SourceSpec) -> Any:
+def open_source_reader(spec: SourceSpec) -> Any:
     """The SequenceReader of a reader-input source."""
     from pointdifformer_ros.datasets import open_sequence
 
@@ -164,7 +164,7 @@ def _frames(spec: SourceSpec) -> Iterator[tuple[int, Any | None]]:
     if spec.kind == "sim":
         yield from ((i, None) for i in range(int(spec.sim["frames"])))
     else:
-        yield from enumerate(open_reader(spec))
+        yield from enumerate(open_source_reader(spec))
 
 
 def build_cache(spec: SourceSpec, processor: ScanProcessor, root: Path, *, workers: int = 1,

@@ -3,13 +3,11 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import os
 import platform
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from pointdifformer_ros.atomic import atomic_write_text
@@ -49,18 +47,6 @@ def _fmt(value: Any) -> str:
     if isinstance(value, float):
         return f"{value:.6g}"
     return str(value)
-
-
-def write_json(path: Path, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(type(obj).__name__)
 
 
 def hardware(device: torch.device) -> str:

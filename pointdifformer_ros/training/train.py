@@ -32,6 +32,7 @@ import yaml
 from torch import nn
 from torch.utils.data import DataLoader
 
+from pointdifformer_ros.atomic import atomic_write_json
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.training import ddp
 from pointdifformer_ros.training.config import AugmentConfig, ScheduleConfig, TrainConfig
@@ -43,7 +44,7 @@ from pointdifformer_ros.training.data import (
     build_cache,
     worker_init,
 )
-from pointdifformer_ros.training.logs import CsvLog, hardware, progress_bar, write_json
+from pointdifformer_ros.training.logs import CsvLog, hardware, progress_bar
 from pointdifformer_ros.training.validation import VAL_KEYS, IndexedDataset, val_score, validate
 
 # Loss-module logs averaged per logged interval (train_log.csv columns).
@@ -76,7 +77,7 @@ class TrainResult:
 # ---------------------------------------------------------------- building blocks
 
 
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+def training_device(name: str, local_rank: int = 0) -> torch.device:
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda":
@@ -282,7 +283,7 @@ def _data_summary(train: list[CachedSequence], val: list[CachedSequence], ds: Pa
 
 def train(cfg: TrainConfig, opts: RunOptions) -> TrainResult:
     """Train (or resume) according to ``cfg``; see the module docstring for what is written."""
-    device = resolve_device(opts.device, int(os.environ.get("LOCAL_RANK", "0") or 0))
+    device = training_device(opts.device, int(os.environ.get("LOCAL_RANK", "0") or 0))
     if opts.threads:
         torch.set_num_threads(opts.threads)
     if device.type == "cuda" and cfg.train.tf32:
@@ -414,7 +415,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
         val = validate(module, val_loader, device, info, [s.name for s in val_seqs], pair_source,
                        progress=opts.progress and info.is_main)
         if info.is_main:
-            write_json(out / "val" / f"step_{state['step']:07d}.json",
+            atomic_write_json(out / "val" / f"step_{state['step']:07d}.json",
                         {"step": state["step"], "epoch": state["epoch"] + 1, **val})
             log.write({"step": state["step"], "epoch": state["epoch"] + 1, "val_loss": val["loss"],
                        "wall_s": time.perf_counter() - run_start, **{f"val_{k}": val.get(k) for k in VAL_KEYS}})
@@ -489,7 +490,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
     state["wall_s"] = time.perf_counter() - run_start
     result.step, result.epoch, result.wall_s = state["step"], state["epoch"], state["wall_s"]
     if info.is_main and (state["step"] > first_step or not (out / "summary.json").exists()):
-        write_json(out / "summary.json", {
+        atomic_write_json(out / "summary.json", {
             "steps": state["step"], "epochs_completed": state["epoch"], "wall_s": state["wall_s"],
             "batch_size": t.batch_size, "world_size": info.world_size, "device": str(device),
             "hardware": hardware(device), "threads": torch.get_num_threads(),
