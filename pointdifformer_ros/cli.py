@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("pointdifformer_ros.training.cli", "train PointDifformer on simulated or recorded sequences"),
     "export": ("pointdifformer_ros.model.export", "export a training checkpoint to a self-contained model artifact"),
     "bench": ("pointdifformer_ros.evaluation.bench", "measure per-scan model latency by stage"),
+    "diagnostics": ("pointdifformer_ros.model.diagnostics", "does a model register, or guess? (no ground truth needed)"),
 }
 
 

@@ -6,13 +6,55 @@ a ROS 1 / ROS 2 bag (``.bag``, ``.mcap``, ``.db3`` or a rosbag2 folder).
 """
 from __future__ import annotations
 
+import argparse
 import os
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from pointdifformer_ros.datasets.base import Frame, SequenceReader
+from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC, Frame, SequenceReader
 from pointdifformer_ros.errors import UserError
 
-__all__ = ["Frame", "SequenceReader", "detect_kind", "open_sequence"]
+__all__ = ["Frame", "SOURCE_OPTIONS", "SequenceReader", "add_source_arguments", "detect_kind", "open_sequence",
+           "source_options"]
+
+
+@dataclass(frozen=True)
+class SourceOption:
+    """One option of :func:`open_sequence` as every command spells it (``--points-topic`` for
+    ``points_topic``), and the formats it applies to."""
+
+    name: str
+    help: str
+    formats: tuple[str, ...]
+    ground_truth: bool = False  # only a command that reads ground truth offers it
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+
+SOURCE_OPTIONS: tuple[SourceOption, ...] = (
+    SourceOption("sequence", "KITTI sequence id, e.g. 00 (default: the only one present)", ("kitti",)),
+    SourceOption("points_topic", "PointCloud2 topic of a bag (default: the only one)", ("bag",)),
+    SourceOption("gt_topic", f"ground-truth pose topic of a bag, Odometry/PoseStamped/... (default: "
+                 f"{GROUND_TRUTH_TOPIC} or the only pose topic)", ("bag",), ground_truth=True),
+    SourceOption("gt_file", "ground truth of a bag as a TUM or KITTI (LiDAR) pose file", ("bag",), ground_truth=True),
+)
+
+
+def add_source_arguments(parser: Any, fmt: str | None = None, ground_truth: bool = True) -> None:
+    """Add the :data:`SOURCE_OPTIONS` of format ``fmt`` (every format when None) to an argparse
+    parser or group; ``ground_truth=False`` leaves out the ground-truth ones."""
+    for option in SOURCE_OPTIONS:
+        if (fmt is None or fmt in option.formats) and (ground_truth or not option.ground_truth):
+            parser.add_argument(option.flag, dest=option.name, default=None, help=option.help)
+
+
+def source_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The :func:`open_sequence` keywords of parsed :func:`add_source_arguments` options."""
+    values = vars(args)
+    return {option.name: values.get(option.name) for option in SOURCE_OPTIONS}
 
 
 def detect_kind(path: str | os.PathLike) -> str:

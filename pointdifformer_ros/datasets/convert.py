@@ -5,7 +5,7 @@ import argparse
 from pathlib import Path
 from typing import Iterator
 
-from pointdifformer_ros.datasets import detect_kind, open_sequence
+from pointdifformer_ros.datasets import add_source_arguments, detect_kind, open_sequence, source_options
 from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC, LIDAR_FRAME, POINTS_TOPIC, WORLD_FRAME, Frame
 from pointdifformer_ros.atomic import check_output_dir
 from pointdifformer_ros.datasets.writers import STORAGES, write_bag
@@ -39,8 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     kitti = sub.add_parser("kitti", help="KITTI odometry: ROOT/sequences/XX/velodyne + ROOT/poses/XX.txt",
                            description=f"Convert a KITTI odometry sequence (LiDAR poses Tr^-1 P Tr). {_TOPICS}")
     kitti.add_argument("input", type=Path, metavar="ROOT", help="KITTI root (with sequences/) or sequence folder")
-    kitti.add_argument("--sequence", default=None, metavar="XX",
-                       help="sequence number, e.g. 00 (default: the only sequence present)")
+    add_source_arguments(kitti, "kitti")
     _common(kitti)
     boreas = sub.add_parser("boreas", help="Boreas: SEQDIR/lidar/*.bin + applanix/lidar_poses.csv",
                             description=f"Convert a Boreas sequence (LiDAR poses in ENU). {_TOPICS}")
@@ -49,10 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     bag = sub.add_parser("bag", help="a ROS 1/ROS 2 bag (+ ground truth topic or TUM/KITTI file)",
                          description=f"Re-encode a bag's scans and ground truth. {_TOPICS}")
     bag.add_argument("input", type=Path, metavar="BAG_IN", help=".bag, .mcap, .db3 or rosbag2 folder")
-    bag.add_argument("--points-topic", default=None, help="PointCloud2 topic (default: the only one)")
-    bag.add_argument("--gt-topic", default=None,
-                     help=f"ground-truth pose topic (default: {GROUND_TRUTH_TOPIC} or the only pose topic)")
-    bag.add_argument("--gt-file", type=Path, default=None, help="ground truth as a TUM or KITTI (LiDAR) pose file")
+    add_source_arguments(bag, "bag")
     _common(bag)
 
 
@@ -61,12 +57,7 @@ def run(args: argparse.Namespace) -> int:
     kind = detect_kind(args.input)
     if kind not in _KINDS[args.kind]:
         raise UserError(f"{args.input} is a {kind.split('-')[0]} input, not {args.kind}")
-    options = {}
-    if args.kind == "kitti":
-        options = {"sequence": args.sequence}
-    elif args.kind == "bag":
-        options = {"points_topic": args.points_topic, "gt_topic": args.gt_topic, "gt_file": args.gt_file}
-    reader = open_sequence(args.input, start=args.start, limit=args.limit, **options)
+    reader = open_sequence(args.input, start=args.start, limit=args.limit, **source_options(args))
     with_pose = 0
 
     def frames() -> Iterator[Frame]:

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
 from pointdifformer_ros.atomic import check_output_dir
+from pointdifformer_ros.datasets import add_source_arguments, source_options
 from pointdifformer_ros.datasets.base import SequenceReader
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.evaluation.outputs import trajectory_filenames, write_outputs, write_robustness
@@ -101,10 +102,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", nargs="?", help="bag (.bag/.mcap/.db3/rosbag2 folder), KITTI root or "
                         "sequence folder, Boreas sequence folder; omit for the embedded demo")
     src = parser.add_argument_group("input")
-    src.add_argument("--sequence", help="KITTI sequence id (default: the only one present)")
-    src.add_argument("--points-topic", help="PointCloud2 topic of a bag (default: the only one)")
-    src.add_argument("--gt-topic", help="ground-truth pose topic of a bag (Odometry/PoseStamped/...)")
-    src.add_argument("--gt-file", help="ground truth as a TUM or KITTI pose file (bags)")
+    add_source_arguments(src)
     src.add_argument("--start", type=int, default=0, help="first scan to use (default 0)")
     src.add_argument("--limit", type=int, help="number of scans to use (default: all)")
     met = parser.add_argument_group("methods")
@@ -157,8 +155,7 @@ def _open_input(args: argparse.Namespace) -> tuple[Callable[[], SequenceReader],
     else:
         path = Path(args.input)
         kind = detect_kind(path)
-        options = {"sequence": args.sequence, "points_topic": args.points_topic, "gt_topic": args.gt_topic,
-                   "gt_file": args.gt_file}
+        options = source_options(args)
     if args.start < 0:
         raise UserError(f"--start must be >= 0, got {args.start}")
     if args.limit is not None and args.limit < 2:

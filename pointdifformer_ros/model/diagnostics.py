@@ -6,7 +6,7 @@
 * Reversal loop: register a pair both ways; T(a <- b) T(b <- a) should be the identity. A regressor
   of "about 1 m forward" answers forward both ways (a loop error of about 2 m).
 
-    python -m pointdifformer_ros.model.diagnostics INPUT [--model M.pt2] [--limit 12]
+    pointdifformer diagnostics INPUT [--model M.pt2] [--limit 12]   (or python -m pointdifformer_ros.model.diagnostics)
 """
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
+from pointdifformer_ros.datasets import add_source_arguments, source_options
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.geometry import make_pose
 from pointdifformer_ros.preprocess import PreprocessConfig, preprocess
@@ -53,35 +54,45 @@ def reversal_loop_cm(registrar, scans: Sequence[np.ndarray]) -> np.ndarray:
     return np.asarray(out)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pointdifformer_ros.model.diagnostics", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = __doc__
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("input", help="any replay input (KITTI/Boreas folder, bag, simulated sequence)")
     parser.add_argument("--model", help="model artifact (default: the shipped model)")
-    parser.add_argument("--sequence", help="KITTI sequence (default: the only one)")
+    add_source_arguments(parser, ground_truth=False)
     parser.add_argument("--start", type=int, default=0, help="first frame (default 0)")
     parser.add_argument("--limit", type=int, default=12, help="scans to use (default 12)")
-    args = parser.parse_args(argv)
-    try:
-        if args.limit < 2 or args.start < 0:
-            raise UserError("--limit must be >= 2 and --start >= 0")
-        from pointdifformer_ros.datasets import open_sequence
-        from pointdifformer_ros.model.runtime import load_registrar
 
-        registrar = load_registrar(args.model)
-        scans = [f.points for f in open_sequence(args.input, sequence=args.sequence, start=args.start,
-                                                 limit=args.limit)]
-        if len(scans) < 2:
-            raise UserError(f"{args.input}: needs at least 2 scans, got {len(scans)}")
-        response = shift_response(registrar, scans)
-        loop = reversal_loop_cm(registrar, scans)
-    except UserError as exc:
-        print(f"diagnostics: error: {exc}", file=sys.stderr)
-        return 2
+
+def run(args: argparse.Namespace) -> int:
+    """``pointdifformer diagnostics``: print the shift response and the reversal loop (UserError if bad input)."""
+    if args.limit < 2 or args.start < 0:
+        raise UserError("--limit must be >= 2 and --start >= 0")
+    from pointdifformer_ros.datasets import open_sequence
+    from pointdifformer_ros.model.runtime import load_registrar
+
+    registrar = load_registrar(args.model)
+    scans = [f.points for f in open_sequence(args.input, start=args.start, limit=args.limit, **source_options(args))]
+    if len(scans) < 2:
+        raise UserError(f"{args.input}: needs at least 2 scans, got {len(scans)}")
+    response = shift_response(registrar, scans)
+    loop = reversal_loop_cm(registrar, scans)
     print(f"model {registrar.path.name}, {len(scans)} scans of {args.input}")
     print(f"shift response {response:.2f} (1 = registers, 0 = ignores the offset)")
     print(f"reversal loop  median {np.median(loop):.1f} cm, max {loop.max():.1f} cm (0 = consistent)")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m pointdifformer_ros.model.diagnostics``, the same as ``pointdifformer diagnostics``."""
+    parser = argparse.ArgumentParser(prog="python -m pointdifformer_ros.model.diagnostics")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except UserError as exc:
+        print(f"diagnostics: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -48,12 +48,12 @@ CACHE_FORMAT = 2
 
 def open_source_reader(spec: SourceSpec) -> Any:
     """The SequenceReader of a reader-input source."""
-    from pointdifformer_ros.datasets import open_sequence
+    from pointdifformer_ros.datasets import SOURCE_OPTIONS, open_sequence
 
     if not Path(spec.path).exists():
         raise UserError(f"data source {spec.name}: {spec.path} does not exist")
-    return open_sequence(spec.path, sequence=spec.sequence, points_topic=spec.points_topic,
-                         gt_topic=spec.gt_topic, gt_file=spec.gt_file, start=spec.start, limit=spec.limit)
+    options = {option.name: getattr(spec, option.name) for option in SOURCE_OPTIONS}  # the config's source keys
+    return open_sequence(spec.path, start=spec.start, limit=spec.limit, **options)
 
 
 _SIMULATOR: dict[str, Any] = {}  # one per process: the source being built (scene construction takes ~2 s)
