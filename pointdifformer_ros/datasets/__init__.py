@@ -1,6 +1,6 @@
 """Dataset readers behind one interface (:class:`SequenceReader` of :class:`Frame`) and writers.
 
-``open_sequence(path)`` recognises a KITTI odometry root (``sequences/``) or sequence folder
+``open_sequence(path)`` (one reader per format, :data:`FORMATS`; their options, :data:`SOURCE_OPTIONS`) recognises a KITTI odometry root (``sequences/``) or sequence folder
 (``sequences/XX`` with ``velodyne/``), a Boreas sequence folder (``lidar/`` + ``applanix/``) and
 a ROS 1 / ROS 2 bag (``.bag``, ``.mcap``, ``.db3`` or a rosbag2 folder).
 """
@@ -10,7 +10,7 @@ import argparse
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC, Frame, SequenceReader
 from pointdifformer_ros.errors import UserError
@@ -89,34 +89,20 @@ def _kitti_sequence_name(root: Path, wanted: str | None) -> str:
     raise UserError(f"{root} has sequences {', '.join(found)}; choose one with --sequence")
 
 
-def open_sequence(path: str | os.PathLike, *, sequence: str | None = None, points_topic: str | None = None,
-                  gt_topic: str | None = None, gt_file: str | os.PathLike | None = None, start: int = 0,
-                  limit: int | None = None) -> SequenceReader:
-    """Open any supported input as a SequenceReader (see the module docstring for the layouts).
+def _open_bag(path: Path, kind: str, start: int, limit: int | None, points_topic: str | None = None,
+              gt_topic: str | None = None, gt_file: str | os.PathLike | None = None) -> SequenceReader:
+    from pointdifformer_ros.datasets.bag import BagSequence
 
-    ``sequence`` applies to KITTI roots (default: the only sequence present); ``points_topic``,
-    ``gt_topic`` and ``gt_file`` apply to bags only.
-    """
-    path = Path(path)
-    kind = detect_kind(path)
-    if kind != "bag":
-        given = [n for n, v in (("points_topic", points_topic), ("gt_topic", gt_topic), ("gt_file", gt_file))
-                 if v is not None]
-        if given:
-            raise UserError(f"{', '.join(given)} only apply to bag inputs; {path} is a {kind.split('-')[0]} input")
-    if kind == "bag":
-        if sequence is not None:
-            raise UserError(f"sequence only applies to KITTI inputs; {path} is a bag")
-        from pointdifformer_ros.datasets.bag import BagSequence
+    return BagSequence(path, points_topic=points_topic, gt_topic=gt_topic, gt_file=gt_file, start=start, limit=limit)
 
-        return BagSequence(path, points_topic=points_topic, gt_topic=gt_topic, gt_file=gt_file, start=start,
-                           limit=limit)
-    if kind == "boreas":
-        if sequence is not None:
-            raise UserError(f"sequence only applies to KITTI inputs; {path} is a Boreas folder")
-        from pointdifformer_ros.datasets.boreas import BoreasSequence
 
-        return BoreasSequence(path, start=start, limit=limit)
+def _open_boreas(path: Path, kind: str, start: int, limit: int | None) -> SequenceReader:
+    from pointdifformer_ros.datasets.boreas import BoreasSequence
+
+    return BoreasSequence(path, start=start, limit=limit)
+
+
+def _open_kitti(path: Path, kind: str, start: int, limit: int | None, sequence: str | None = None) -> SequenceReader:
     from pointdifformer_ros.datasets.kitti import KittiSequence
 
     if kind == "kitti-sequence":
@@ -127,3 +113,44 @@ def open_sequence(path: str | os.PathLike, *, sequence: str | None = None, point
             raise UserError(f"{path} is KITTI sequence {seqdir.name}, not {sequence}")
         return KittiSequence(seqdir.parent.parent, sequence=seqdir.name, start=start, limit=limit)
     return KittiSequence(path, sequence=_kitti_sequence_name(path, sequence), start=start, limit=limit)
+
+
+@dataclass(frozen=True)
+class Format:
+    """One input format: its reader (``open(path, kind, start, limit, **its SOURCE_OPTIONS)``) and names."""
+
+    open: Callable[..., SequenceReader]
+    title: str  # "bag inputs", "KITTI inputs"
+    article: str  # what an input of it is: "a bag"
+
+
+FORMATS: dict[str, Format] = {  # detect_kind's answers, less "-sequence"
+    "bag": Format(_open_bag, "bag", "a bag"),
+    "boreas": Format(_open_boreas, "Boreas", "a Boreas folder"),
+    "kitti": Format(_open_kitti, "KITTI", "a KITTI input"),
+}
+
+
+def open_sequence(path: str | os.PathLike, *, start: int = 0, limit: int | None = None,
+                  **options: Any) -> SequenceReader:
+    """Open any supported input as a SequenceReader (see the module docstring for the layouts).
+
+    ``options`` are :data:`SOURCE_OPTIONS` (None: not given): ``sequence`` applies to KITTI roots
+    (default: the only sequence present); ``points_topic``, ``gt_topic`` and ``gt_file`` to bags only.
+    """
+    known = {option.name: option for option in SOURCE_OPTIONS}
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise TypeError(f"open_sequence() got unexpected options {', '.join(unknown)}")
+    path = Path(path)
+    kind = detect_kind(path)
+    fmt = kind.split("-")[0]
+    given = {name: value for name, value in options.items() if value is not None}
+    misplaced = [known[name] for name in known if name in given and fmt not in known[name].formats]
+    bag_only = [option.name for option in misplaced if option.formats == ("bag",)]
+    if bag_only:
+        raise UserError(f"{', '.join(bag_only)} only apply to bag inputs; {path} is a {fmt} input")
+    for option in misplaced:
+        titles = " or ".join(FORMATS[f].title for f in option.formats)
+        raise UserError(f"{option.name} only applies to {titles} inputs; {path} is {FORMATS[fmt].article}")
+    return FORMATS[fmt].open(path, kind, start, limit, **given)
