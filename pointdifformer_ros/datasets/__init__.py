@@ -1,8 +1,9 @@
 """Dataset readers behind one interface (:class:`SequenceReader` of :class:`Frame`) and writers.
 
-``open_sequence(path)`` (one reader per format, :data:`FORMATS`; their options, :data:`SOURCE_OPTIONS`) recognises a KITTI odometry root (``sequences/``) or sequence folder
+``open_sequence(path)`` recognises a KITTI odometry root (``sequences/``) or sequence folder
 (``sequences/XX`` with ``velodyne/``), a Boreas sequence folder (``lidar/`` + ``applanix/``) and
-a ROS 1 / ROS 2 bag (``.bag``, ``.mcap``, ``.db3`` or a rosbag2 folder).
+a ROS 1 / ROS 2 bag (``.bag``, ``.mcap``, ``.db3`` or a rosbag2 folder). One reader per format
+(:data:`FORMATS`); their options are declared once (:data:`SOURCE_OPTIONS`) for every command.
 """
 from __future__ import annotations
 
