@@ -59,7 +59,7 @@ from pointdifformer_ros.pointcloud2 import NS_PER_S, read_scan, stamp_to_ns
 from pointdifformer_ros.ros.conversions import matrix_from_transform_msg
 from pointdifformer_ros.ros.messages import ScanOutputs, scan_outputs
 from pointdifformer_ros.ros.parameters import NodeSettings, declare_settings
-from pointdifformer_ros.ros.worker import LatestQueue, _percentile, _Stats, _WarnLimiter
+from pointdifformer_ros.ros.worker import LatestQueue, NodeCounters, _WarnLimiter, percentile
 
 NODE_NAME = "pointdifformer"
 
@@ -109,7 +109,7 @@ class OdometryNode(Node):
         self._extrinsics: dict[str, np.ndarray] = {}
         self._path: deque[PoseStamped] = deque(maxlen=max(s.path_length, 1))
         self._reset_requested = threading.Event()
-        self._stats = _Stats()
+        self._stats = NodeCounters()
         self._stats_lock = threading.Lock()
         self._queue = LatestQueue(s.queue_size)
         self._reported_drops = 0
@@ -315,7 +315,7 @@ class OdometryNode(Node):
             "scans_skipped": skipped, "resets": resets, "queue_length": len(self._queue),
             "window_drop_rate": round(drop_rate, 4),
             "latency_ms_mean": round(float(np.mean(latency)), 2) if latency else 0.0,
-            "latency_ms_p95": round(_percentile(latency, 95), 2),
+            "latency_ms_p95": round(percentile(latency, 95), 2),
             "latency_ms_max": round(max(latency), 2) if latency else 0.0,
             "processing_ms_mean": round(float(np.mean(processing)), 2) if processing else 0.0,
         }

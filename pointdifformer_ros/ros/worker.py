@@ -53,7 +53,9 @@ class LatestQueue:
 
 
 @dataclass
-class _Stats:
+class NodeCounters:
+    """The node's scan counts since start and this diagnostics window's timings."""
+
     received: int = 0
     published: int = 0
     skipped: int = 0
@@ -85,5 +87,6 @@ class _WarnLimiter:
         self._logger.warning(message + suffix)
 
 
-def _percentile(values: list[float], q: float) -> float:
+def percentile(values: list[float], q: float) -> float:
+    """The q-th percentile, 0 for no values."""
     return float(np.percentile(values, q)) if values else 0.0
