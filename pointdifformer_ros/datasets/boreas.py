@@ -90,7 +90,7 @@ def read_applanix(csv_path: str | os.PathLike) -> BoreasPoses:
     return BoreasPoses(stamps.astype(np.int64), poses, velocity)
 
 
-def read_lidar_poses(csv_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+def read_timed_lidar_poses(csv_path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """LiDAR poses from a Boreas lidar_poses.csv -> (stamps in seconds (M,), poses (M, 4, 4) in ENU)."""
     table = read_applanix(csv_path)
     return table.stamps_us / 1e6, table.poses
@@ -167,6 +167,10 @@ class BoreasSequence:
                 raise UserError(f"{csv} has no pose within {tolerance_s * 1e3:g} ms of scan {self.bins[k].name} "
                                 f"({len(table.stamps_us)} poses, {len(self.bins)} scans selected)")
             self.poses = table.poses[idx]
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return self.poses is not None
 
     def __len__(self) -> int:
         return len(self.bins)

@@ -46,14 +46,14 @@ CACHE_FORMAT = 2
 # ---------------------------------------------------------------- sources
 
 
-def open_reader(spec: SourceSpec) -> Any:
+def open_source_reader(spec: SourceSpec) -> Any:
     """The SequenceReader of a reader-input source."""
-    from pointdifformer_ros.datasets import open_sequence
+    from pointdifformer_ros.datasets import SOURCE_OPTIONS, open_sequence
 
     if not Path(spec.path).exists():
         raise UserError(f"data source {spec.name}: {spec.path} does not exist")
-    return open_sequence(spec.path, sequence=spec.sequence, points_topic=spec.points_topic,
-                         gt_topic=spec.gt_topic, gt_file=spec.gt_file, start=spec.start, limit=spec.limit)
+    options = {option.name: getattr(spec, option.name) for option in SOURCE_OPTIONS}  # the config's source keys
+    return open_sequence(spec.path, start=spec.start, limit=spec.limit, **options)
 
 
 _SIMULATOR: dict[str, Any] = {}  # one per process: the source being built (scene construction takes ~2 s)
@@ -164,7 +164,7 @@ def _frames(spec: SourceSpec) -> Iterator[tuple[int, Any | None]]:
     if spec.kind == "sim":
         yield from ((i, None) for i in range(int(spec.sim["frames"])))
     else:
-        yield from enumerate(open_reader(spec))
+        yield from enumerate(open_source_reader(spec))
 
 
 def build_cache(spec: SourceSpec, processor: ScanProcessor, root: Path, *, workers: int = 1,
