@@ -345,11 +345,12 @@ class OdometryNode(Node):
     # -- shutdown
 
     def close(self) -> None:
-        """Stop the worker (finishing the scan in hand) and join it."""
+        """Stop the worker (finishing the scan in hand) and join it, then the pipeline's model thread."""
         self._stop.set()
         self._queue.close()
         if self._worker is not None and self._worker.is_alive():
             self._worker.join(timeout=30.0)
+        self.pipeline.close()
 
 
 def points_qos(reliability: str) -> QoSProfile:

@@ -107,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
         node.close()
         status = {kv.key: kv.value for kv in node.diagnostics().values}
         executor.shutdown()
+        spinner.join(timeout=10.0)
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     return _report(args, samples, status, time.perf_counter() - started)
