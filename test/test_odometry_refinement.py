@@ -32,7 +32,7 @@ def corridor():
 
 @pytest.fixture(scope="module")
 def model():
-    return load_registrar(cpu_threads=1)
+    return load_registrar()
 
 
 def _run(pipeline, frames, knocks=None):

@@ -186,28 +186,20 @@ def _random_artifact(config: dict[str, Any] | None, n: int, out_dir: Path) -> Pa
 
 
 def measure_pipeline(registrar: Any, raws: list[np.ndarray], warmup: int) -> dict[str, Any]:
-    """The whole default odometry pipeline (model + map refinement, one torch thread beside it) and
-    KISS-ICP's own loop on the same scans (10 Hz stamps): per-scan wall time and the pipeline's stages."""
-    import torch
-
+    """The whole default odometry pipeline (model + map refinement) and KISS-ICP's own loop on the
+    same scans (10 Hz stamps): per-scan wall time and the pipeline's stages."""
     from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
     from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        pipeline = OdometryPipeline(registrar, PipelineConfig(max_time_gap=0.0, reset_on_backwards=False,
-                                                              preprocess=registrar.preprocess))
-        totals, stages = [], []
-        for i, raw in enumerate(raws):
-            t0 = time.perf_counter()
-            step = pipeline.process(0.1 * i, raw)
-            if i > warmup:
-                totals.append((time.perf_counter() - t0) * 1e3)
-                stages.append(step.timings_ms)
-        pipeline.close()
-    finally:
-        torch.set_num_threads(threads)
+    pipeline = OdometryPipeline(registrar, PipelineConfig(max_time_gap=0.0, reset_on_backwards=False,
+                                                          preprocess=registrar.preprocess))
+    totals, stages = [], []
+    for i, raw in enumerate(raws):
+        t0 = time.perf_counter()
+        step = pipeline.process(0.1 * i, raw)
+        if i > warmup:
+            totals.append((time.perf_counter() - t0) * 1e3)
+            stages.append(step.timings_ms)
     kiss, kiss_ms = ScanToMapOdometry("kiss-icp"), []
     for i, raw in enumerate(raws):
         t0 = time.perf_counter()
@@ -308,7 +300,7 @@ def _print_row(device: str, n: int, r: dict[str, Any]) -> None:
         stages = "  ".join(f"{k} {v:.1f}" for k, v in r["pipeline_stages_ms"].items())
         ratio = r["pipeline_ms_per_scan"] / r["kiss_icp_ms_per_scan"]
         print(f"  pipeline (model + map refinement): {r['pipeline_ms_per_scan']:.1f} ms/scan = {ratio:.2f} x KISS-ICP's "
-              f"{r['kiss_icp_ms_per_scan']:.1f} ms; stages (ms, model ones on their thread): {stages}")
+              f"{r['kiss_icp_ms_per_scan']:.1f} ms; stages (ms): {stages}")
     for route, row in r.get("hks_methods", {}).items():
         err = f", max rel err vs full dense {row['max_rel_err']:.1e}" if "max_rel_err" in row else ""
         print(f"  hks {route}: {row['ms']:.1f} ms{err}")

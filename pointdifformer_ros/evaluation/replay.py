@@ -197,12 +197,12 @@ def _method_names(args: argparse.Namespace) -> list[str]:
     return names
 
 
-def _load_model(args: argparse.Namespace, cpu_threads: int | None = None
+def _load_model(args: argparse.Namespace
                 ) -> tuple[ModelRegistrar, PreprocessConfig, dict[str, object]]:
     """The model and the preprocessing it owns (its artifact's metadata), and metrics.json's ``model``."""
     from pointdifformer_ros.model.runtime import load_registrar
 
-    registrar = load_registrar(args.model, args.device, cpu_threads=cpu_threads)
+    registrar = load_registrar(args.model, args.device)
     info: dict[str, object] = {"path": str(registrar.path), "device": registrar.device,
                                "preprocess": dataclasses.asdict(registrar.preprocess),
                                "metadata": registrar.metadata}
@@ -225,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
     config = replay_pipeline_config(None, args.seed, args.samplings, args.refinement, args.initial_guess)
     registrar, model_pre, model_info = (None, None, None)
     if MODEL_METHOD in names and config.uses_model:  # before the input: a missing model fails before a demo simulation
-        registrar, model_pre, model_info = _load_model(args, cpu_threads=1 if config.refinement == "map" else None)
+        registrar, model_pre, model_info = _load_model(args)
         model_info.update(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess)
     factory, input_info = _open_input(args)
     reader = factory()

@@ -200,7 +200,6 @@ def run_all(names: list[str], make: Callable[[str], OdometryMethod], reader: Seq
         run, gt = run_method(method, reader, len(reader), perturbation, seed, first_index, progress)
         runs[name] = run
         if isinstance(method, PipelineMethod) and name == MODEL_METHOD:
-            method.pipeline.close()
             stats = dataclasses.asdict(method.pipeline.stats)
             if method.conditions:  # how evenly the geometry constrains x, y, z (degenerate above 150)
                 stats["condition_median"] = float(np.median(method.conditions))

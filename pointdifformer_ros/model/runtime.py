@@ -116,19 +116,12 @@ class ModelRegistrar:
             torch.cuda.synchronize()
 
 
-def load_registrar(path: str | Path | None = None, device: str = "cpu", precision: str = "auto",
-                   cpu_threads: int | None = None) -> ModelRegistrar:
+def load_registrar(path: str | Path | None = None, device: str = "cpu", precision: str = "auto") -> ModelRegistrar:
     """A Registrar for the artifact at ``path`` (None: the shipped model).
 
     device: "cpu", "cuda" or "auto". precision: "auto" (bfloat16 attention on CPUs with bf16 units when
-    the file has it, else float32), "float32" (exact) or "bfloat16". cpu_threads: torch's intra-op
-    threads (process-wide); 1 when the map refinement runs beside the model, because OpenMP workers
-    that spin while the refinement holds the other core made the model 4-10x slower (2-core CPU).
+    the file has it, else float32), "float32" (exact) or "bfloat16".
     """
-    if cpu_threads is not None:
-        if cpu_threads < 1:
-            raise UserError(f"cpu_threads must be >= 1, got {cpu_threads}")
-        torch.set_num_threads(cpu_threads)
     if precision not in ("auto", "float32", "bfloat16"):
         raise UserError(f"precision {precision!r}: expected auto, float32 or bfloat16")
     if path is None:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -102,8 +101,9 @@ class OdometryPipeline:
     """Stateful odometry over a stream of scans. Each scan is encoded exactly once.
 
     With ``refinement: map`` the model's registration and a constant-velocity prediction are
-    initial guesses for :class:`~pointdifformer_ros.odometry.refinement.MapRefiner`; the model
-    runs on a worker thread while the velocity guess is refined (the C++ parts release the GIL).
+    initial guesses for :class:`~pointdifformer_ros.odometry.refinement.MapRefiner`. They run one
+    after the other: on the 2-core CPU a model thread beside the refinement was slower (304 ms a
+    KITTI scan against 196-217 ms), the C++ parts holding the GIL and torch losing its second core.
     Nothing changes unless the scan is accepted: a scan that raises ScanError leaves the chain as it was.
     """
 
@@ -113,7 +113,6 @@ class OdometryPipeline:
             raise UserError("this pipeline configuration needs a model (initial_guess velocity runs without one)")
         self.registrar = registrar
         self.refiner = MapRefiner(self.config.refine) if self.config.refinement == "map" else None
-        self._executor = ThreadPoolExecutor(1, thread_name_prefix="pointdifformer-model") if self.refiner else None
         self.stats = PipelineStats()
         self.reset()
 
@@ -125,10 +124,6 @@ class OdometryPipeline:
         self._pose_covariance = np.eye(6) * ORIGIN_VARIANCE
         if self.refiner is not None:
             self.refiner.reset()
-
-    def close(self) -> None:
-        if self._executor is not None:
-            self._executor.shutdown(wait=True)
 
     @property
     def pose(self) -> np.ndarray:
@@ -193,42 +188,28 @@ class OdometryPipeline:
     def _refined_step(self, stamp: float, points: np.ndarray, times: np.ndarray | None, event: str | None,
                       first: bool, dt: float | None, timings: dict[str, float]) -> StepResult:
         refiner, cfg = self.refiner, self.config
-        assert refiner is not None and self._executor is not None
-        model = None
-        model_timings: dict[str, float] = {}
+        assert refiner is not None
+        t0 = time.perf_counter()
+        scan = refiner.prepare(points, times, np.zeros(6) if first else refiner.deskew_velocity)
+        timings["prepare"] = (time.perf_counter() - t0) * 1e3
+        alignments: list[Alignment] = []
+        prediction = np.eye(4) if first else refiner.predict(float(dt))  # type: ignore[arg-type]
+        speculative: Alignment | None = None
+        if not first and cfg.initial_guess != "model":
+            alignments.append(refiner.coarse(scan, prediction, "velocity"))
+            # KISS-ICP's own step from the prediction when the coarse result confirms it (GICP may
+            # slide along a degenerate direction; the prior does not)
+            confirmed = agree(prediction, alignments[0].relative, 2 * cfg.refine.agreement_m,
+                              3 * cfg.refine.agreement_deg)
+            start = dataclasses.replace(alignments[0], relative=prediction) if confirmed else alignments[0]
+            speculative = refiner.fine(scan, start)
+        encoded, model_rel = None, None
         if cfg.uses_model:
-            model = self._executor.submit(self._model_step, points, None if first else self._previous, model_timings)
-        try:
-            t0 = time.perf_counter()
-            scan = refiner.prepare(points, times, np.zeros(6) if first else refiner.deskew_velocity)
-            timings["prepare"] = (time.perf_counter() - t0) * 1e3
-            alignments: list[Alignment] = []
-            prediction = np.eye(4) if first else refiner.predict(float(dt))  # type: ignore[arg-type]
-            speculative: Alignment | None = None
-            if not first and cfg.initial_guess != "model":
-                alignments.append(refiner.coarse(scan, prediction, "velocity"))
-                # While the model still runs: KISS-ICP's own step from the prediction when the coarse
-                # result confirms it (GICP may slide along a degenerate direction; the prior does not).
-                confirmed = agree(prediction, alignments[0].relative, 2 * cfg.refine.agreement_m,
-                                  3 * cfg.refine.agreement_deg)
-                start = dataclasses.replace(alignments[0], relative=prediction) if confirmed else alignments[0]
-                speculative = refiner.fine(scan, start)
-            encoded, model_rel = None, None
-            if model is not None:
-                try:
-                    encoded, model_rel, _ = model.result()
-                except ScanError:
-                    if cfg.initial_guess == "model":
-                        raise  # auto goes on with the velocity guess alone
-        except BaseException:
-            if model is not None:
-                model.cancel()
-                try:
-                    model.result()
-                except Exception:
-                    pass
-            raise
-        timings.update(model_timings)
+            try:
+                encoded, model_rel, _ = self._model_step(points, None if first else self._previous, timings)
+            except ScanError:
+                if cfg.initial_guess == "model":
+                    raise  # auto goes on with the velocity guess alone
         if first:
             self.reset()
             refiner.accept(scan, np.eye(4), None, np.eye(4))

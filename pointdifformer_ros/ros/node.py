@@ -144,9 +144,7 @@ class OdometryNode(Node):
         except UserError as exc:
             raise UserError(f"parameter device: {exc}") from None
         try:
-            # one torch thread when the refinement runs beside the model (see load_registrar)
-            threads = 1 if s.refinement == "map" and self.device == "cpu" else None
-            registrar = load_registrar(s.model_path or None, device=self.device, cpu_threads=threads)
+            registrar = load_registrar(s.model_path or None, device=self.device)
         except UserError:
             raise
         except Exception as exc:  # a broken install or file: still one line, not a traceback
@@ -345,12 +343,11 @@ class OdometryNode(Node):
     # -- shutdown
 
     def close(self) -> None:
-        """Stop the worker (finishing the scan in hand) and join it, then the pipeline's model thread."""
+        """Stop the worker (finishing the scan in hand) and join it."""
         self._stop.set()
         self._queue.close()
         if self._worker is not None and self._worker.is_alive():
             self._worker.join(timeout=30.0)
-        self.pipeline.close()
 
 
 def points_qos(reliability: str) -> QoSProfile:
