@@ -203,6 +203,7 @@ class OdometryPipeline:
                               3 * cfg.refine.agreement_deg)
             start = dataclasses.replace(alignments[0], relative=prediction) if confirmed else alignments[0]
             speculative = refiner.fine(scan, start)
+        timings["velocity"] = (time.perf_counter() - t0) * 1e3 - timings["prepare"]  # its GICP + KISS step
         encoded, model_rel = None, None
         if cfg.uses_model:
             try:
@@ -215,6 +216,7 @@ class OdometryPipeline:
             refiner.accept(scan, np.eye(4), None, np.eye(4))
             return self._commit(stamp, event, encoded, np.eye(4), 1.0, np.zeros((6, 6)), "first", None, dt, timings)
         c = cfg.refine
+        t1 = time.perf_counter()
         if model_rel is not None:
             if alignments and agree(model_rel, alignments[0].relative, 2 * c.agreement_m, 3 * c.agreement_deg):
                 alignments[0].candidate = "model+velocity"  # the same basin: one GICP run serves both
@@ -230,7 +232,7 @@ class OdometryPipeline:
             best = _best(alignments, c.tie)
             self.stats.recoveries += 1
             self.stats.recovery_ms += (time.perf_counter() - t_rec) * 1e3
-        timings["coarse"] = (time.perf_counter() - t0) * 1e3 - timings["prepare"]
+        timings["coarse"] = (time.perf_counter() - t1) * 1e3  # the model's guess (and recovery), refined
         t2 = time.perf_counter()
         if best.fit < c.min_fit:
             fallback = model_rel if model_rel is not None else prediction
