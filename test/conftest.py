@@ -23,3 +23,16 @@ def trajectories_root() -> Path:
     if not TRAJECTORIES.is_dir():
         pytest.skip("../shared/data/trajectories not present")
     return TRAJECTORIES
+
+
+@pytest.fixture
+def context():
+    """A fresh rclpy context for one test (after test_node_support pinned the ROS domain)."""
+    import test_node_support  # noqa: F401
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx, args=[])
+    yield ctx
+    ctx.try_shutdown()

@@ -9,13 +9,11 @@ import threading
 import types
 
 import numpy as np
-import pytest
 
 from test_node_support import Recorder, make_cloud, scene_points
 
-import rclpy  # noqa: E402  (after test_node_support pinned the ROS domain)
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # noqa: E402
-from rclpy.context import Context  # noqa: E402
+from rclpy.context import Context  # noqa: E402  (after test_node_support pinned the ROS domain)
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
@@ -35,14 +33,6 @@ class StillRegistrar:
 
     def register(self, previous: int, current: int) -> Registration:
         return Registration(np.eye(3), np.zeros(3), 0.9, True)
-
-
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx, args=[])
-    yield ctx
-    ctx.try_shutdown()
 
 
 def _node(context: Context, period: float) -> OdometryNode:

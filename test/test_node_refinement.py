@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from test_node_support import make_cloud
 
-import rclpy  # noqa: E402  (after test_node_support pinned the ROS domain)
-from rclpy.context import Context  # noqa: E402
+from rclpy.context import Context  # noqa: E402  (after test_node_support pinned the ROS domain)
 from rclpy.parameter import Parameter  # noqa: E402
 
 from pointdifformer_ros.geometry import invert  # noqa: E402
@@ -17,14 +15,6 @@ from pointdifformer_ros.ros.node import OdometryNode  # noqa: E402
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence  # noqa: E402
 
 SEC = 1_000_000_000
-
-
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx, args=[])
-    yield ctx
-    ctx.try_shutdown()
 
 
 def _node(context: Context) -> OdometryNode:

@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import adjoint, make_pose
-from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, RefinementConfig, agree
+from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, RefinementConfig
 from pointdifformer_ros.preprocess import PreprocessConfig, preprocess_samplings
 from pointdifformer_ros.registration import Registrar, Registration
 
@@ -46,8 +46,8 @@ class PipelineConfig:
     initial_guess: str = "auto"  # auto: model and constant velocity, best fit wins; or only one of them
     refine: RefinementConfig = field(default_factory=RefinementConfig)
     recovery_yaws_deg: tuple[float, ...] = DEFAULT_RECOVERY_YAWS  # tried when no primary candidate fits
-    # translation condition number above which the geometry counts as degenerate: measured ~10 in
-    # streets (simulated urban, real KITTI), 75-115 on the simulated highway, 175-215 in the corridor
+    # translation condition number above which the geometry counts as degenerate: replay medians
+    # (metrics.json condition_median) 8.9 on real KITTI, 93.5 on the simulated highway, 166 in the corridor
     degenerate_condition: float = 150.0
 
     def __post_init__(self) -> None:
@@ -199,8 +199,7 @@ class OdometryPipeline:
             alignments.append(refiner.coarse(scan, prediction, "velocity"))
             # KISS-ICP's own step from the prediction when the coarse result confirms it (GICP may
             # slide along a degenerate direction; the prior does not)
-            confirmed = agree(prediction, alignments[0].relative, 2 * cfg.refine.agreement_m,
-                              3 * cfg.refine.agreement_deg)
+            confirmed = cfg.refine.same_basin(prediction, alignments[0].relative)
             start = dataclasses.replace(alignments[0], relative=prediction) if confirmed else alignments[0]
             speculative = refiner.fine(scan, start)
         timings["velocity"] = (time.perf_counter() - t0) * 1e3 - timings["prepare"]  # its GICP + KISS step
@@ -218,7 +217,7 @@ class OdometryPipeline:
         c = cfg.refine
         t1 = time.perf_counter()
         if model_rel is not None:
-            if alignments and agree(model_rel, alignments[0].relative, 2 * c.agreement_m, 3 * c.agreement_deg):
+            if alignments and c.same_basin(model_rel, alignments[0].relative):
                 alignments[0].candidate = "model+velocity"  # the same basin: one GICP run serves both
             else:
                 alignments.append(refiner.coarse(scan, model_rel, "model"))
@@ -243,11 +242,10 @@ class OdometryPipeline:
                       f"this scan, pose continued from the {'model' if model_rel is not None else 'velocity'} estimate")
             return self._commit(stamp, reason, encoded, fallback, best.fit, cov, "fallback", model_rel, dt, timings)
         fine = speculative if speculative is not None and best is alignments[0] else refiner.fine(scan, best)
-        if fine.fit < best.fit - c.tie or not agree(fine.relative, best.relative, 2 * c.agreement_m,
-                                                          3 * c.agreement_deg):
+        if fine.fit < best.fit - c.tie or not c.same_basin(fine.relative, best.relative):
             fine = best  # the map pulled it away from a better scan fit: keep the coarse estimate
         cov, condition = refiner.covariance(fine, [a for a in alignments if a is not best])
-        smooth = agree(prediction, fine.relative, 2 * c.agreement_m, 3 * c.agreement_deg)
+        smooth = c.same_basin(prediction, fine.relative)
         refiner.accept(scan, fine.relative, dt, prediction, smooth)
         timings["refine"] = (time.perf_counter() - t2) * 1e3
         return self._commit(stamp, event, encoded, fine.relative, fine.fit, cov, best.candidate.split(":")[0],
@@ -265,9 +263,8 @@ class OdometryPipeline:
             self.stats.resets += 1
         ad = adjoint(self._pose)
         self._pose_covariance = self._pose_covariance + ad @ covariance @ ad.T
-        self._pose = self._pose @ relative
-        if self.refiner is not None:
-            self._pose = self.refiner.pose.copy()
+        # the refiner keeps the pose it refined against its map; the model alone accumulates here
+        self._pose = self.refiner.pose.copy() if self.refiner is not None else self._pose @ relative
         self._previous = encoded
         self._previous_stamp = stamp
         self.stats.candidates[candidate] = self.stats.candidates.get(candidate, 0) + 1

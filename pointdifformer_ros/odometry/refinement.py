@@ -47,8 +47,8 @@ class RefinementConfig:
     num_neighbors: int = 20  # for the GICP covariances (10 saved 11 ms a scan but failed 2 more held-out pairs)
     fit_distance: float = 0.25  # tight inlier gate of the fit score
     min_fit: float = 0.3  # below it no candidate fits (right alignments score 0.35-0.7 by overlap, wrong ones 0.2-0.3)
-    agreement_m: float = 0.2  # two coarse results closer than this (and agreement_deg) agree
-    agreement_deg: float = 1.0
+    same_basin_m: float = 0.4  # two poses closer than this and same_basin_deg lie in one basin
+    same_basin_deg: float = 3.0
     ambiguity: float = 0.05  # candidates within this fit of the best inflate the covariance
     tie: float = 0.02  # candidates within this fit of the best tie: the velocity guess wins
     # ICP's Hessian is overconfident: scaled so that its standard deviations match the errors
@@ -58,10 +58,14 @@ class RefinementConfig:
     variance_floor_rad: float = 0.002
     num_threads: int = 1
 
+    def same_basin(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether two relative poses are close enough for one refinement to serve both."""
+        return agree(a, b, self.same_basin_m, self.same_basin_deg)
+
     def __post_init__(self) -> None:
         if not 0 <= self.min_range < self.max_range:
             raise UserError(f"refinement: need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
-        for name in ("coarse_voxel_size", "fit_distance", "agreement_m", "agreement_deg"):
+        for name in ("coarse_voxel_size", "fit_distance", "same_basin_m", "same_basin_deg"):
             if not getattr(self, name) > 0:
                 raise UserError(f"refinement.{name} must be > 0, got {getattr(self, name)}")
         if not self.coarse_gates or not all(g > 0 for g in self.coarse_gates):
@@ -232,7 +236,7 @@ class MapRefiner:
     def covariance(self, chosen: Alignment, others: list[Alignment]) -> tuple[np.ndarray, float]:
         """6x6 covariance (x, y, z, rx, ry, rz) of the chosen relative pose in the previous scan's
         frame, and the condition number of its translation part (how unevenly the geometry
-        constrains the three directions: ~10 in a street, ~100 on a highway, ~200 in a corridor).
+        constrains the three directions: replay medians 9 in streets, 94 on a highway, 166 in a corridor).
 
         The GICP Hessian (at the coarse estimate, centimetres away), scaled by the reduced
         chi-square of its residuals and by ``hessian_scale``, plus a floor, plus the spread of the
