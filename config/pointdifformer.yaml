@@ -17,6 +17,8 @@ pointdifformer:
     # Odometry: the model proposes, the map refines (README "Which setting to pick").
     refinement: map             # map: refined against a local map (cm precision) | none: the model alone (paper)
     initial_guess: auto         # auto: model + constant velocity, best fit wins | model | velocity (no model pass)
+    model_process: true         # the model in its own process, on another core beside the refinement
+    model_threads: 1            # torch threads of that process
     # Frames (REP-105). odom_frame is base_frame at the first scan.
     odom_frame: odom
     base_frame: base_link

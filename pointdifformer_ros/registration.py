@@ -6,6 +6,8 @@ from typing import Protocol
 
 import numpy as np
 
+from pointdifformer_ros.geometry import make_pose
+
 
 @dataclass
 class Registration:
@@ -27,3 +29,14 @@ class Registrar(Protocol):
 
     def register(self, previous: object, current: object) -> Registration:
         """Pose of the current scan in the previous scan's frame."""
+
+
+
+def average_registrations(regs: list[Registration]) -> np.ndarray:
+    """4x4 mean of rigid transforms: mean translation, rotation = the chordal mean (the rotation
+    nearest the mean matrix, by SVD). Exact for one registration."""
+    if len(regs) == 1:
+        return make_pose(regs[0].rotation, regs[0].translation)
+    u, _, vt = np.linalg.svd(np.mean([r.rotation for r in regs], axis=0))
+    flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    return make_pose(u @ flip @ vt, np.mean([r.translation for r in regs], axis=0))

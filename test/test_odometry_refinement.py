@@ -82,10 +82,11 @@ def test_dropped_frames_are_bridged_with_a_time_aware_prediction(urban):
     assert np.median(errors[:, 0]) < 0.05
 
 
-@pytest.mark.parametrize("yaw, rescuer", [(20.0, "model"), (45.0, "recovery")])
+@pytest.mark.parametrize("yaw, rescuer", [(30.0, "model"), (45.0, "recovery")])
 def test_the_model_rescues_a_knock_that_the_motion_prior_cannot(urban, model, yaw, rescuer):
-    """Scan 8 seen from a frame turned by ``yaw``: beyond the constant-velocity basin, within the
-    model's (20 deg) or the yaw-hypothesis recovery's (45 deg)."""
+    """Scan 8 seen from a frame turned by ``yaw``: beyond the constant-velocity basin (KISS-ICP's
+    step from the prediction still recovers 20 deg here), within the model's (30 deg) or the
+    yaw-hypothesis recovery's (45 deg)."""
     frames = urban[:9]
     knocks = {8: make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))}
     alone, truths = _run(OdometryPipeline(None, PipelineConfig(initial_guess="velocity")), frames, knocks)

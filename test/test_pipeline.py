@@ -6,9 +6,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pointdifformer_ros.errors import ScanError
-from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig, average_registrations
-from pointdifformer_ros.registration import Registration
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 from pointdifformer_ros.preprocess import PreprocessConfig
+from pointdifformer_ros.registration import Registration, average_registrations
 
 
 class CentroidRegistrar:

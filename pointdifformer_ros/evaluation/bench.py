@@ -194,12 +194,15 @@ def measure_pipeline(registrar: Any, raws: list[np.ndarray], warmup: int) -> dic
     pipeline = OdometryPipeline(registrar, PipelineConfig(max_time_gap=0.0, reset_on_backwards=False,
                                                           preprocess=registrar.preprocess))
     totals, stages = [], []
-    for i, raw in enumerate(raws):
-        t0 = time.perf_counter()
-        step = pipeline.process(0.1 * i, raw)
-        if i > warmup:
-            totals.append((time.perf_counter() - t0) * 1e3)
-            stages.append(step.timings_ms)
+    try:
+        for i, raw in enumerate(raws):
+            t0 = time.perf_counter()
+            step = pipeline.process(0.1 * i, raw)
+            if i > warmup:
+                totals.append((time.perf_counter() - t0) * 1e3)
+                stages.append(step.timings_ms)
+    finally:
+        pipeline.close()
     kiss, kiss_ms = ScanToMapOdometry("kiss-icp"), []
     for i, raw in enumerate(raws):
         t0 = time.perf_counter()

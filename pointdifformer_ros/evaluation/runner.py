@@ -197,7 +197,11 @@ def run_all(names: list[str], make: Callable[[str], OdometryMethod], reader: Seq
     stats: dict[str, object] = {}
     for name in names:
         method = make(name)
-        run, gt = run_method(method, reader, len(reader), perturbation, seed, first_index, progress)
+        try:
+            run, gt = run_method(method, reader, len(reader), perturbation, seed, first_index, progress)
+        finally:
+            if isinstance(method, PipelineMethod):
+                method.pipeline.close()  # its model process
         runs[name] = run
         if isinstance(method, PipelineMethod) and name == MODEL_METHOD:
             stats = dataclasses.asdict(method.pipeline.stats)

@@ -1,9 +1,10 @@
 """The scan -> pose pipeline shared by the ROS node and the replay tool.
 
 The model proposes, the map refines. Per scan: the model samples, encodes (once per scan, cached)
-and registers against the previous scan; its estimate and a time-aware constant-velocity prediction
-are initial guesses for the scan-to-map refinement (:mod:`.refinement`), the best fit wins, and
-the pose and its covariance accumulate. ``refinement: none`` is the paper's model alone.
+and registers against the previous scan, in its own process; meanwhile KISS-ICP's step runs from a
+time-aware constant-velocity prediction. When the model's estimate confirms that step it is kept;
+otherwise both guesses are refined coarse to fine (:mod:`.refinement`) and the best fit wins. The
+pose and its covariance accumulate. ``refinement: none`` is the paper's model alone.
 Nothing here imports ROS, so offline replay and the live node run the exact same code.
 
 With ``samplings`` K > 1 each scan is sampled K times (seeds seed .. seed + K - 1) and the K pairwise
@@ -12,18 +13,18 @@ random sampling happened to keep, and that part averages out (K times the model'
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.geometry import adjoint, make_pose
-from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, RefinementConfig
-from pointdifformer_ros.preprocess import PreprocessConfig, preprocess_samplings
-from pointdifformer_ros.registration import Registrar, Registration
+from pointdifformer_ros.geometry import adjoint
+from pointdifformer_ros.model.worker import LocalModel, ModelOutcome, ModelProcess
+from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, PreparedScan, RefinementConfig
+from pointdifformer_ros.preprocess import PreprocessConfig
+from pointdifformer_ros.registration import Registrar
 
 
 MAX_SAMPLINGS = 16
@@ -49,6 +50,10 @@ class PipelineConfig:
     # translation condition number above which the geometry counts as degenerate: replay medians
     # (metrics.json condition_median) 8.9 on real KITTI, 93.5 on the simulated highway, 166 in the corridor
     degenerate_condition: float = 150.0
+    # the model in its own process, on another core beside the refinement (refinement map, a model file);
+    # false: one after the other in this process
+    model_process: bool = True
+    model_threads: int = 1  # torch threads of the model process
 
     def __post_init__(self) -> None:
         if not 1 <= self.samplings <= MAX_SAMPLINGS:
@@ -59,6 +64,8 @@ class PipelineConfig:
             raise UserError(f"initial_guess must be one of {', '.join(INITIAL_GUESSES)}, got {self.initial_guess!r}")
         if self.refinement == "none" and self.initial_guess == "velocity":
             raise UserError("initial_guess velocity needs refinement map (without it there is no estimate)")
+        if isinstance(self.model_threads, bool) or not isinstance(self.model_threads, int) or self.model_threads < 1:
+            raise UserError(f"model_threads must be an integer >= 1, got {self.model_threads!r}")
         if not all(np.isfinite(self.recovery_yaws_deg)) or any(abs(y) > 180 for y in self.recovery_yaws_deg):
             raise UserError(f"recovery yaws must be finite degrees in [-180, 180], got {list(self.recovery_yaws_deg)}")
 
@@ -101,10 +108,10 @@ class OdometryPipeline:
     """Stateful odometry over a stream of scans. Each scan is encoded exactly once.
 
     With ``refinement: map`` the model's registration and a constant-velocity prediction are
-    initial guesses for :class:`~pointdifformer_ros.odometry.refinement.MapRefiner`. They run one
-    after the other: on the 2-core CPU a model thread beside the refinement was slower (304 ms a
-    KITTI scan against 196-217 ms), the C++ parts holding the GIL and torch losing its second core.
-    Nothing changes unless the scan is accepted: a scan that raises ScanError leaves the chain as it was.
+    initial guesses for :class:`~pointdifformer_ros.odometry.refinement.MapRefiner`. With a model
+    file and ``model_process`` the model runs in its own process while KISS-ICP's step runs here (a
+    thread would not do: the C++ parts hold the GIL). Nothing changes unless the scan is accepted:
+    a scan that raises ScanError leaves the chain as it was. ``close()`` stops the model process.
     """
 
     def __init__(self, registrar: Registrar | None, config: PipelineConfig | None = None):
@@ -113,8 +120,23 @@ class OdometryPipeline:
             raise UserError("this pipeline configuration needs a model (initial_guess velocity runs without one)")
         self.registrar = registrar
         self.refiner = MapRefiner(self.config.refine) if self.config.refinement == "map" else None
+        self._model = self._executor(registrar) if self.config.uses_model else None
         self.stats = PipelineStats()
         self.reset()
+
+    def _executor(self, registrar: Registrar | None) -> LocalModel | ModelProcess | None:
+        if registrar is None:
+            return None
+        from pointdifformer_ros.model.runtime import ModelRegistrar
+
+        if self.config.model_process and self.refiner is not None and isinstance(registrar, ModelRegistrar):
+            return ModelProcess(str(registrar.path), registrar.device, registrar.precision, self.config.model_threads)
+        return LocalModel(registrar)
+
+    def close(self) -> None:
+        """Stop the model process, if one runs."""
+        if self._model is not None:
+            self._model.close()
 
     def reset(self) -> None:
         """Forget the previous scan and the map; restart the pose at identity."""
@@ -137,7 +159,7 @@ class OdometryPipeline:
         dt = None if first else stamp - self._previous_stamp  # type: ignore[operator]
         timings: dict[str, float] = {}
         if self.refiner is None:
-            encoded, model_rel, quality = self._model_step(points, None if first else self._previous, timings)
+            encoded, model_rel, quality = self._model_result(self._start_model(points, first), timings)
             if first:
                 return self._commit(stamp, event, encoded, np.eye(4), 1.0, np.zeros((6, 6)), "first", None,
                                     dt, timings)
@@ -149,64 +171,43 @@ class OdometryPipeline:
 
     # ---------------------------------------------------------------- model
 
-    def _model_step(self, points: np.ndarray, previous: list[object] | None,
-                    timings: dict[str, float]) -> tuple[list[object], np.ndarray | None, float]:
-        """Sample, encode and (with a previous scan) register: (encodings, relative or None, quality)."""
-        assert self.registrar is not None
-        t0 = time.perf_counter()
+    def _start_model(self, points: np.ndarray, first: bool) -> Callable[[], ModelOutcome]:
+        assert self._model is not None
         seeds = range(self.config.seed, self.config.seed + self.config.samplings)
-        sampled = preprocess_samplings(points, self.config.preprocess, seeds)
-        t1 = time.perf_counter()
-        encoded = [self.registrar.encode(s) for s in sampled]
-        t2 = time.perf_counter()
-        timings.update(preprocess=(t1 - t0) * 1e3, encode=(t2 - t1) * 1e3)
-        if previous is None:
-            return encoded, None, 0.0
-        regs = [self.registrar.register(p, c) for p, c in zip(previous, encoded)]
-        timings["register"] = (time.perf_counter() - t2) * 1e3
-        good = [r for r in regs if r.valid and np.isfinite(r.rotation).all() and np.isfinite(r.translation).all()]
-        if not good:
-            return encoded, None, 0.0
-        quality = sum(float(r.quality) for r in good) / len(regs)  # an invalid sampling counts as quality 0
-        return encoded, average_registrations(good), quality
+        return self._model.start(points, self.config.preprocess, seeds, None if first else self._previous)
 
-    def _model_yaw_hypotheses(self, points: np.ndarray) -> list[tuple[str, np.ndarray]]:
-        """Recovery: the model on the current scan turned by each yaw hypothesis."""
-        assert self.registrar is not None and self._previous is not None
-        sampled = preprocess_samplings(points, self.config.preprocess, [self.config.seed])[0]
-        out = []
-        for yaw in self.config.recovery_yaws_deg:
-            turn = make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))
-            turned = (sampled @ turn[:3, :3].T).astype(np.float32)
-            reg = self.registrar.register(self._previous[0], self.registrar.encode(turned))
-            if reg.valid and np.isfinite(reg.rotation).all() and np.isfinite(reg.translation).all():
-                out.append((f"recovery:{yaw:g}", make_pose(reg.rotation, reg.translation) @ turn))
-        return out
+    @staticmethod
+    def _model_result(pending: Callable[[], ModelOutcome], timings: dict[str, float]) -> tuple[object, np.ndarray | None,
+                                                                                              float]:
+        """(encodings handle, relative or None, quality) of a started model step."""
+        t0 = time.perf_counter()
+        outcome = pending()
+        timings.update(outcome.timings_ms)
+        timings["model_wait"] = (time.perf_counter() - t0) * 1e3
+        return outcome.handle, outcome.relative, outcome.quality
 
     # ---------------------------------------------------------------- refinement
 
     def _refined_step(self, stamp: float, points: np.ndarray, times: np.ndarray | None, event: str | None,
                       first: bool, dt: float | None, timings: dict[str, float]) -> StepResult:
-        refiner, cfg = self.refiner, self.config
+        refiner, cfg, c = self.refiner, self.config, self.config.refine
         assert refiner is not None
+        pending = self._start_model(points, first) if self._model is not None else None  # runs beside what follows
         t0 = time.perf_counter()
         scan = refiner.prepare(points, times, np.zeros(6) if first else refiner.deskew_velocity)
         timings["prepare"] = (time.perf_counter() - t0) * 1e3
-        alignments: list[Alignment] = []
         prediction = np.eye(4) if first else refiner.predict(float(dt))  # type: ignore[arg-type]
-        speculative: Alignment | None = None
+        alignments: list[Alignment] = []
         if not first and cfg.initial_guess != "model":
-            alignments.append(refiner.coarse(scan, prediction, "velocity"))
-            # KISS-ICP's own step from the prediction when the coarse result confirms it (GICP may
-            # slide along a degenerate direction; the prior does not)
-            confirmed = cfg.refine.same_basin(prediction, alignments[0].relative)
-            start = dataclasses.replace(alignments[0], relative=prediction) if confirmed else alignments[0]
-            speculative = refiner.fine(scan, start)
-        timings["velocity"] = (time.perf_counter() - t0) * 1e3 - timings["prepare"]  # its GICP + KISS step
+            # KISS-ICP's own step from the prediction (its prior holds along a degenerate direction,
+            # where GICP would slide), with the GICP normal equations there for the covariance
+            step = refiner.fine(scan, Alignment(prediction, 0.0, "velocity"))
+            alignments.append(refiner.linearise(scan, step))
+        timings["velocity"] = (time.perf_counter() - t0) * 1e3 - timings["prepare"]
         encoded, model_rel = None, None
-        if cfg.uses_model:
+        if pending is not None:
             try:
-                encoded, model_rel, _ = self._model_step(points, None if first else self._previous, timings)
+                encoded, model_rel, _ = self._model_result(pending, timings)
             except ScanError:
                 if cfg.initial_guess == "model":
                     raise  # auto goes on with the velocity guess alone
@@ -214,24 +215,24 @@ class OdometryPipeline:
             self.reset()
             refiner.accept(scan, np.eye(4), None, np.eye(4))
             return self._commit(stamp, event, encoded, np.eye(4), 1.0, np.zeros((6, 6)), "first", None, dt, timings)
-        c = cfg.refine
         t1 = time.perf_counter()
-        if model_rel is not None:
-            if alignments and c.same_basin(model_rel, alignments[0].relative):
-                alignments[0].candidate = "model+velocity"  # the same basin: one GICP run serves both
-            else:
+        step = alignments[0] if alignments else None
+        if step is not None and step.fit >= c.min_fit and (model_rel is None or c.confirms(model_rel, step.relative)):
+            if model_rel is not None:
+                step.candidate = "model+velocity"  # the model confirms the step: one refinement serves both
+            best = fine = self._slide(scan, step, prediction)
+        else:  # something is off (a gap, a knock, a model far away): refine every guess coarse to fine
+            if step is not None:
+                alignments.append(refiner.coarse(scan, prediction, "velocity"))
+            if model_rel is not None:
                 alignments.append(refiner.coarse(scan, model_rel, "model"))
-        if not alignments:
-            raise ScanError("no initial guess (the model gave no valid registration); scan skipped, chain kept")
-        best = _best(alignments, c.tie)
-        if best.fit < c.min_fit and cfg.recovery_yaws_deg and self.registrar is not None and self._previous:
-            t_rec = time.perf_counter()
-            for name, guess in self._model_yaw_hypotheses(points):
-                alignments.append(refiner.coarse(scan, guess, name))
+            if not alignments:
+                raise ScanError("no initial guess (the model gave no valid registration); scan skipped, chain kept")
             best = _best(alignments, c.tie)
-            self.stats.recoveries += 1
-            self.stats.recovery_ms += (time.perf_counter() - t_rec) * 1e3
-        timings["coarse"] = (time.perf_counter() - t1) * 1e3  # the model's guess (and recovery), refined
+            if best.fit < c.min_fit and cfg.recovery_yaws_deg and self._model is not None and self._previous is not None:
+                best = self._recover(scan, points, alignments)
+            fine = None
+        timings["coarse"] = (time.perf_counter() - t1) * 1e3  # the guesses refined coarse (and recovery)
         t2 = time.perf_counter()
         if best.fit < c.min_fit:
             fallback = model_rel if model_rel is not None else prediction
@@ -241,15 +242,42 @@ class OdometryPipeline:
             reason = (f"no initial guess fits (best fit {best.fit:.2f} < min_fit {c.min_fit}); map rebuilt from "
                       f"this scan, pose continued from the {'model' if model_rel is not None else 'velocity'} estimate")
             return self._commit(stamp, reason, encoded, fallback, best.fit, cov, "fallback", model_rel, dt, timings)
-        fine = speculative if speculative is not None and best is alignments[0] else refiner.fine(scan, best)
-        if fine.fit < best.fit - c.tie or not c.same_basin(fine.relative, best.relative):
-            fine = best  # the map pulled it away from a better scan fit: keep the coarse estimate
+        if fine is None:
+            fine = best if best is step else refiner.fine(scan, best)
+            if fine.fit < best.fit - c.tie or not c.same_basin(fine.relative, best.relative):
+                fine = best  # the map pulled it away from a better scan fit: keep the coarse estimate
         cov, condition = refiner.covariance(fine, [a for a in alignments if a is not best])
         smooth = c.same_basin(prediction, fine.relative)
         refiner.accept(scan, fine.relative, dt, prediction, smooth)
         timings["refine"] = (time.perf_counter() - t2) * 1e3
         return self._commit(stamp, event, encoded, fine.relative, fine.fit, cov, best.candidate.split(":")[0],
                             model_rel, dt, timings, condition)
+
+    def _slide(self, scan: PreparedScan, step: Alignment, prediction: np.ndarray) -> Alignment:
+        """Where the geometry is degenerate (a corridor) the prior holds KISS-ICP's step back along the
+        free direction; scan-to-scan GICP slides along it. KISS-ICP's step from GICP's result is kept
+        when it fits as well (measured on the simulated corridor: 48 cm RMSE against 70 cm)."""
+        assert self.refiner is not None
+        c = self.config.refine
+        if self.refiner.covariance(step, [])[1] <= self.config.degenerate_condition:
+            return step
+        slid = self.refiner.coarse(scan, prediction, step.candidate)
+        if c.same_basin(prediction, slid.relative):
+            return step
+        moved = self.refiner.fine(scan, slid)
+        return moved if moved.fit >= step.fit - c.tie and c.same_basin(moved.relative, slid.relative) else step
+
+    def _recover(self, scan: PreparedScan, points: np.ndarray, alignments: list[Alignment]) -> Alignment:
+        """No primary guess fits: the model on the scan turned by each recovery yaw, each refined coarse."""
+        assert self._model is not None and self.refiner is not None
+        t0 = time.perf_counter()
+        cfg = self.config
+        for yaw, guess in self._model.hypotheses(points, cfg.preprocess, cfg.seed, cfg.recovery_yaws_deg,
+                                                 self._previous):
+            alignments.append(self.refiner.coarse(scan, guess, f"recovery:{yaw:g}"))
+        self.stats.recoveries += 1
+        self.stats.recovery_ms += (time.perf_counter() - t0) * 1e3
+        return _best(alignments, cfg.refine.tie)
 
     # ---------------------------------------------------------------- bookkeeping
 
@@ -297,16 +325,6 @@ def _best(alignments: list[Alignment], tie: float) -> Alignment:
     data cannot tell candidates apart (a corridor), the motion prior is the better bet."""
     top = max(a.fit for a in alignments)
     return next(a for a in alignments if a.fit >= top - tie)
-
-
-def average_registrations(regs: list[Registration]) -> np.ndarray:
-    """4x4 mean of rigid transforms: mean translation, rotation = the chordal mean (the rotation
-    nearest the mean matrix, by SVD). Exact for one registration."""
-    if len(regs) == 1:
-        return make_pose(regs[0].rotation, regs[0].translation)
-    u, _, vt = np.linalg.svd(np.mean([r.rotation for r in regs], axis=0))
-    flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-    return make_pose(u @ flip @ vt, np.mean([r.translation for r in regs], axis=0))
 
 
 def covariance_from_quality(quality: float, mode: str = "quality", constant: float = 0.01,

@@ -6,20 +6,22 @@ Per scan:
 
 1. ``prepare``: deskew with the current velocity over the scan's time span, KISS-ICP's two voxel
    grids, and a small_gicp cloud with covariances and a k-d tree (the next scan's target);
-2. ``coarse``: from one initial guess, scan-to-scan GICP against the last accepted scan, first
-   with a wide gate, then a tight one (``coarse_gates``): the first step must admit the model's error;
-3. ``fine``: KISS-ICP's scan-to-map alignment from the chosen coarse result, behind its adaptive
-   3-sigma gate, then the fit check;
+2. ``fine``: KISS-ICP's scan-to-map alignment from an initial guess, behind its adaptive 3-sigma
+   gate, then the fit check; ``linearise``: the GICP normal equations at its result;
+3. ``coarse`` (when the guesses disagree or fit poorly): from one initial guess, scan-to-scan GICP
+   against the last accepted scan with a wide gate (``coarse_gates``): the first step must admit
+   the model's error; ``fine`` follows from the best;
 4. ``accept``: the scan goes into the map at its pose (a wrong pose would corrupt the map for
    every later scan, so only a checked one does).
 
-Fit score (:func:`fit_score`): the fraction of the scan's points whose nearest neighbour in the
+Fit score (:meth:`MapRefiner.fit`): the fraction of the scan's points whose nearest neighbour in the
 last accepted scan lies within ``fit_distance`` after alignment. The gate is tight on purpose: a
 wrong local minimum still finds many partners within a metre (walls slide along walls), few within
 a quarter of one.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +51,10 @@ class RefinementConfig:
     min_fit: float = 0.3  # below it no candidate fits (right alignments score 0.35-0.7 by overlap, wrong ones 0.2-0.3)
     same_basin_m: float = 0.4  # two poses closer than this and same_basin_deg lie in one basin
     same_basin_deg: float = 3.0
+    # the model confirms KISS-ICP's step when its guess lies within the refinement's basin of it
+    # (1 m, 5 deg: GICP from the guess would land there too); otherwise every guess is refined
+    confirm_m: float = 1.0
+    confirm_deg: float = 5.0
     ambiguity: float = 0.05  # candidates within this fit of the best inflate the covariance
     tie: float = 0.02  # candidates within this fit of the best tie: the velocity guess wins
     # ICP's Hessian is overconfident: scaled so that its standard deviations match the errors
@@ -62,10 +68,14 @@ class RefinementConfig:
         """Whether two relative poses are close enough for one refinement to serve both."""
         return agree(a, b, self.same_basin_m, self.same_basin_deg)
 
+    def confirms(self, guess: np.ndarray, refined: np.ndarray) -> bool:
+        """Whether a guess lies within the refinement's basin of a refined pose."""
+        return agree(guess, refined, self.confirm_m, self.confirm_deg)
+
     def __post_init__(self) -> None:
         if not 0 <= self.min_range < self.max_range:
             raise UserError(f"refinement: need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
-        for name in ("coarse_voxel_size", "fit_distance", "same_basin_m", "same_basin_deg"):
+        for name in ("coarse_voxel_size", "fit_distance", "same_basin_m", "same_basin_deg", "confirm_m", "confirm_deg"):
             if not getattr(self, name) > 0:
                 raise UserError(f"refinement.{name} must be > 0, got {getattr(self, name)}")
         if not self.coarse_gates or not all(g > 0 for g in self.coarse_gates):
@@ -211,6 +221,17 @@ class MapRefiner:
             return Alignment(nearest_rotation(guess), 0.0, candidate)
         return Alignment(relative, self.fit(scan, relative), candidate, np.asarray(result.H, dtype=np.float64),
                          float(result.error), int(result.num_inliers))
+
+    def linearise(self, scan: PreparedScan, alignment: Alignment) -> Alignment:
+        """``alignment`` with the GICP normal equations at its pose (one linearisation; the pose stays)."""
+        c = self.config
+        assert self.previous is not None
+        result = self._sg.align(self.previous.cloud, scan.cloud, self.previous.tree,
+                                init_T_target_source=nearest_rotation(alignment.relative), registration_type="GICP",
+                                max_correspondence_distance=c.coarse_gates[-1], max_iterations=1,
+                                num_threads=c.num_threads)
+        return dataclasses.replace(alignment, hessian=np.asarray(result.H, dtype=np.float64), error=float(result.error),
+                                   inliers=int(result.num_inliers))
 
     def fit(self, scan: PreparedScan, relative: np.ndarray) -> float:
         """Fit score of ``relative`` (see the module docstring)."""

@@ -131,7 +131,7 @@ class OdometryNode(Node):
             f"PointDifformer odometry on '{self.resolve_topic_name('points')}' ({s.qos_reliability}) with "
             f"{model} on {self.device}; {s.odom_frame} -> {s.base_frame}, "
             f"N={s.preprocess.num_points}, refinement {s.refinement}, initial guess {s.initial_guess}, "
-            f"queue {s.queue_size}")
+            f"model process {s.model_process and s.refinement == 'map'}, queue {s.queue_size}")
 
     def _load_model(self, s: NodeSettings) -> tuple[Registrar, str]:
         """The exported model on the resolved device; every failure becomes one UserError line."""
@@ -348,6 +348,7 @@ class OdometryNode(Node):
         self._queue.close()
         if self._worker is not None and self._worker.is_alive():
             self._worker.join(timeout=30.0)
+        self.pipeline.close()
 
 
 def points_qos(reliability: str) -> QoSProfile:

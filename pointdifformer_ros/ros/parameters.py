@@ -70,6 +70,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("initial_guess", _PIPE.initial_guess, "refinement's initial guesses: auto (model and constant "
               "velocity, best fit wins), model, or velocity (no model pass; no recovery from knocks)",
               choices=INITIAL_GUESSES),
+    ParamSpec("model_process", _PIPE.model_process, "run the model in its own process beside the refinement "
+              "(another core; with refinement map); false: one after the other in the node's process"),
+    ParamSpec("model_threads", _PIPE.model_threads, "torch threads of the model process", int_range=(1, 256)),
     ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
     ParamSpec("base_frame", "base_link", "robot frame the odometry is expressed for"),
     ParamSpec("lidar_frame", "", "LiDAR frame; empty = the cloud's header.frame_id"),
@@ -122,7 +125,8 @@ class _Settings:
     def pipeline(self) -> PipelineConfig:
         return PipelineConfig(preprocess=self.preprocess, seed=self.seed, samplings=self.samplings,
                               max_time_gap=self.max_time_gap, reset_on_backwards=self.reset_on_backwards,
-                              refinement=self.refinement, initial_guess=self.initial_guess)
+                              refinement=self.refinement, initial_guess=self.initial_guess,
+                              model_process=self.model_process, model_threads=self.model_threads)
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> Any:

@@ -1,0 +1,230 @@
+"""The model's per-scan step, in this process or in a spawned one beside the map refinement.
+
+On a 2-core CPU the refinement's C++ parts (kiss-icp, small_gicp) hold the GIL, so a model *thread*
+beside them was slower than running one after the other; a model *process* runs truly in parallel.
+Both executors run the same :func:`model_step`, so their results are the same for the same threads.
+Encodings stay where they were made: the pipeline holds an opaque handle to its previous scan's.
+"""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+import weakref
+from multiprocessing.connection import Connection
+from pathlib import Path
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from pointdifformer_ros.errors import ScanError, UserError
+from pointdifformer_ros.geometry import make_pose
+from pointdifformer_ros.preprocess import PreprocessConfig, preprocess_samplings
+from pointdifformer_ros.registration import Registrar, average_registrations
+
+
+@dataclass
+class ModelOutcome:
+    """One scan through the model: a handle to its encodings, its registration against the previous
+    scan (None without a previous scan or when every sampling was invalid) and its quality."""
+
+    handle: Any
+    relative: np.ndarray | None
+    quality: float
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def model_step(registrar: Registrar, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
+               previous: list[object] | None) -> tuple[list[object], np.ndarray | None, float, dict[str, float]]:
+    """Sample, encode and (with a previous scan's encodings) register: (encodings, relative, quality, ms)."""
+    t0 = time.perf_counter()
+    sampled = preprocess_samplings(points, preprocess, seeds)
+    t1 = time.perf_counter()
+    encoded = [registrar.encode(s) for s in sampled]
+    t2 = time.perf_counter()
+    timings = {"preprocess": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3}
+    if previous is None:
+        return encoded, None, 0.0, timings
+    regs = [registrar.register(p, c) for p, c in zip(previous, encoded)]
+    timings["register"] = (time.perf_counter() - t2) * 1e3
+    good = [r for r in regs if r.valid and np.isfinite(r.rotation).all() and np.isfinite(r.translation).all()]
+    if not good:
+        return encoded, None, 0.0, timings
+    quality = sum(float(r.quality) for r in good) / len(regs)  # an invalid sampling counts as quality 0
+    return encoded, average_registrations(good), quality, timings
+
+
+def yaw_hypotheses(registrar: Registrar, points: np.ndarray, preprocess: PreprocessConfig, seed: int,
+                   yaws_deg: Sequence[float], previous: list[object]) -> list[tuple[float, np.ndarray]]:
+    """Recovery: the model on the current scan turned by each yaw, as relative poses of the unturned scan."""
+    sampled = preprocess_samplings(points, preprocess, [seed])[0]
+    out = []
+    for yaw in yaws_deg:
+        c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+        turn = make_pose(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
+        reg = registrar.register(previous[0], registrar.encode((sampled @ turn[:3, :3].T).astype(np.float32)))
+        if reg.valid and np.isfinite(reg.rotation).all() and np.isfinite(reg.translation).all():
+            out.append((float(yaw), make_pose(reg.rotation, reg.translation) @ turn))
+    return out
+
+
+class LocalModel:
+    """The model step in this process: the handle is the encodings themselves."""
+
+    def __init__(self, registrar: Registrar):
+        self.registrar = registrar
+
+    def start(self, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
+              previous: Any) -> Callable[[], ModelOutcome]:
+        """Run the step now; the returned callable gives its outcome (or raises its ScanError)."""
+        try:
+            outcome = ModelOutcome(*model_step(self.registrar, points, preprocess, seeds, previous))
+        except ScanError as exc:
+            error = exc
+            return lambda: _raise(error)
+        return lambda: outcome
+
+    def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
+                   previous: Any) -> list[tuple[float, np.ndarray]]:
+        return yaw_hypotheses(self.registrar, points, preprocess, seed, yaws_deg, previous)
+
+    def close(self) -> None:
+        pass
+
+
+def _raise(error: Exception) -> Any:
+    raise error
+
+
+class ModelProcess:
+    """The model step in a child process with its own copy of the artifact (``path``), so that it
+    runs on another core while the refinement runs here. ``start`` returns at once. Encodings stay
+    in the child; the handle is an integer, and only the handle passed as ``previous`` (and the new
+    one) are kept there. The child is a fresh interpreter (``python -m``), not a fork or a
+    multiprocessing spawn: neither ROS threads nor the caller's main module are carried into it."""
+
+    def __init__(self, path: str, device: str = "cpu", precision: str = "auto", threads: int = 1):
+        ours, theirs = socket.socketpair()
+        package_root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
+        self._process = subprocess.Popen(
+            [sys.executable, "-m", "pointdifformer_ros.model.worker", str(theirs.fileno()), str(path), device,
+             precision, str(int(threads))], pass_fds=[theirs.fileno()], env=env, stdin=subprocess.DEVNULL)
+        theirs.close()
+        self._conn = Connection(ours.detach())
+        self._pending = False
+        self._next = 0
+        self._closer = weakref.finalize(self, _stop, self._process, self._conn)
+        self._receive()  # the model loaded (or its UserError)
+
+    def start(self, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
+              previous: Any) -> Callable[[], ModelOutcome]:
+        self._finish_pending()
+        self._next += 1
+        handle = self._next
+        xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
+        self._send(("step", handle, xyz, preprocess, list(seeds), previous))
+        self._pending = True
+
+        def result() -> ModelOutcome:
+            if not self._pending:
+                raise RuntimeError("model step result already taken")
+            self._pending = False
+            relative, quality, timings = self._receive()
+            return ModelOutcome(handle, relative, quality, timings)
+
+        return result
+
+    def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
+                   previous: Any) -> list[tuple[float, np.ndarray]]:
+        self._finish_pending()
+        xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
+        self._send(("yaws", xyz, preprocess, seed, list(yaws_deg), previous))
+        return self._receive()
+
+    def close(self) -> None:
+        self._closer()
+
+    def _finish_pending(self) -> None:
+        if self._pending:  # a result never taken (its scan failed early): drain it
+            self._pending = False
+            try:
+                self._receive()
+            except ScanError:
+                pass
+
+    def _send(self, message: tuple) -> None:
+        try:
+            self._conn.send(message)
+        except OSError:
+            raise RuntimeError(f"the model process has stopped (exit code {self._process.poll()})") from None
+
+    def _receive(self) -> Any:
+        try:
+            kind, payload = self._conn.recv()
+        except (EOFError, OSError):
+            raise RuntimeError(f"the model process has stopped (exit code {self._process.poll()})") from None
+        if kind == "ok":
+            return payload
+        raise {"scan": ScanError, "user": UserError}.get(kind, RuntimeError)(payload)
+
+
+def _stop(process: subprocess.Popen, conn: Connection) -> None:
+    try:
+        conn.send(("close",))
+    except OSError:
+        pass
+    conn.close()
+    try:
+        process.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def _serve(conn: Any, path: str, device: str, precision: str, threads: int) -> None:
+    """The model process: load the artifact, then answer requests until "close" or a closed pipe."""
+    import torch
+
+    torch.set_num_threads(threads)
+    try:
+        from pointdifformer_ros.model.runtime import load_registrar
+
+        registrar = load_registrar(path, device, precision)
+    except UserError as exc:
+        conn.send(("user", str(exc)))
+        return
+    conn.send(("ok", None))
+    encodings: dict[int, list[object]] = {}
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        if message[0] == "close":
+            return
+        try:
+            if message[0] == "step":
+                _, handle, points, preprocess, seeds, previous = message
+                encoded, relative, quality, timings = model_step(registrar, points, preprocess, seeds,
+                                                                 encodings.get(previous))
+                encodings = {k: v for k, v in encodings.items() if k == previous}
+                encodings[handle] = encoded
+                conn.send(("ok", (relative, quality, timings)))
+            else:
+                _, points, preprocess, seed, yaws, previous = message
+                conn.send(("ok", yaw_hypotheses(registrar, points, preprocess, seed, yaws, encodings[previous])))
+        except ScanError as exc:
+            conn.send(("scan", str(exc)))
+        except UserError as exc:
+            conn.send(("user", str(exc)))
+        except Exception as exc:  # a bug in the model process must reach the caller, not hang it
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+if __name__ == "__main__":
+    _fd, _path, _device, _precision, _threads = sys.argv[1:6]
+    _serve(Connection(int(_fd)), _path, _device, _precision, int(_threads))

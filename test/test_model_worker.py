@@ -1,0 +1,85 @@
+"""The model step in its own process: the same answers as in this process, errors that arrive as they would."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pointdifformer_ros.errors import ScanError, UserError
+from pointdifformer_ros.model.runtime import load_registrar
+from pointdifformer_ros.model.worker import LocalModel, ModelProcess
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
+from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return list(simulate_sequence(SimConfig(preset="urban", sensor="hdl64", frames=4, seed=4244, traffic=False)))
+
+
+@pytest.fixture(scope="module")
+def registrar():
+    return load_registrar(precision="float32")
+
+
+@pytest.fixture()
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the model process's default: the same arithmetic on both sides
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_the_process_answers_as_this_process_does(frames, registrar, one_thread):
+    local, child = LocalModel(registrar), ModelProcess(str(registrar.path), "cpu", "float32", threads=1)
+    try:
+        pre = registrar.preprocess
+        previous = {}
+        for name, executor in (("local", local), ("child", child)):
+            first = executor.start(frames[0].points, pre, [0], None)()
+            assert first.relative is None
+            second = executor.start(frames[1].points, pre, [0], first.handle)()
+            previous[name] = (first.handle, second)
+        a, b = previous["local"][1], previous["child"][1]
+        np.testing.assert_allclose(a.relative, b.relative, atol=1e-5)
+        assert a.quality == pytest.approx(b.quality, abs=1e-5)
+        assert set(b.timings_ms) == {"preprocess", "encode", "register"}
+
+        # a scan that fails there fails here, and the chain's previous scan is still there after it
+        pending = child.start(np.zeros((5, 3)), pre, [0], previous["child"][0])
+        with pytest.raises(ScanError, match="min_points"):
+            pending()
+        again = child.start(frames[1].points, pre, [0], previous["child"][0])()
+        np.testing.assert_allclose(again.relative, b.relative, atol=1e-6)
+        hypotheses = child.hypotheses(frames[1].points, pre, 0, [0.0, 90.0], previous["child"][0])
+        assert [yaw for yaw, _ in hypotheses] == [0.0, 90.0]
+        np.testing.assert_allclose(hypotheses[0][1], local.hypotheses(frames[1].points, pre, 0, [0.0],
+                                                                      previous["local"][0])[0][1], atol=1e-5)
+    finally:
+        child.close()
+    with pytest.raises(RuntimeError, match="model process has stopped"):
+        child.start(frames[2].points, registrar.preprocess, [0], None)
+
+
+def test_a_missing_model_file_is_a_one_line_error(tmp_path):
+    with pytest.raises(UserError, match="bad.pt2"):
+        ModelProcess(str(tmp_path / "bad.pt2"))
+
+
+def test_the_pipeline_runs_the_model_beside_the_refinement(frames, registrar, one_thread):
+    poses = {}
+    for in_child in (True, False):
+        pipeline = OdometryPipeline(registrar, PipelineConfig(model_process=in_child, preprocess=registrar.preprocess))
+        assert isinstance(pipeline._model, ModelProcess if in_child else LocalModel)
+        try:
+            steps = [pipeline.process(f.stamp, f.points, f.time) for f in frames]
+        finally:
+            pipeline.close()
+        assert all(s.model_relative is not None for s in steps[1:])
+        poses[in_child] = np.array([s.pose for s in steps])
+    np.testing.assert_allclose(poses[True], poses[False], atol=1e-6)
+
+
+def test_model_threads_must_be_a_positive_integer():
+    with pytest.raises(UserError, match="model_threads"):
+        PipelineConfig(model_threads=0)
