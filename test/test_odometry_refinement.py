@@ -10,7 +10,8 @@ from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
 from pointdifformer_ros.evaluation.robustness import Knocks, kept_frames
 from pointdifformer_ros.geometry import invert, make_pose, transform_points
 from pointdifformer_ros.model.runtime import load_registrar
-from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig, mirror_twin
+from pointdifformer_ros.odometry.refinement import Alignment
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
 
@@ -82,11 +83,11 @@ def test_dropped_frames_are_bridged_with_a_time_aware_prediction(urban):
     assert np.median(errors[:, 0]) < 0.05
 
 
-@pytest.mark.parametrize("yaw, rescuer", [(30.0, "model"), (45.0, "recovery")])
+@pytest.mark.parametrize("yaw, rescuer", [(30.0, "model"), (45.0, "recovery"), (180.0, "recovery")])
 def test_the_model_rescues_a_knock_that_the_motion_prior_cannot(urban, model, yaw, rescuer):
     """Scan 8 seen from a frame turned by ``yaw``: beyond the constant-velocity basin (KISS-ICP's
     step from the prediction still recovers 20 deg here), within the model's (30 deg) or the
-    yaw-hypothesis recovery's (45 deg)."""
+    yaw-hypothesis recovery's (45 deg, 180 deg: deskewed again in the frame found, else ~0.4 m off)."""
     frames = urban[:9]
     knocks = {8: make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))}
     alone, truths = _run(OdometryPipeline(None, PipelineConfig(initial_guess="velocity")), frames, knocks)
@@ -173,3 +174,14 @@ def test_kept_frames_and_knocks_are_seeded():
     assert np.abs(yaws).max() <= 22.5 and np.abs(yaws).max() > 20 and np.abs(shifts).max() <= 2.5
     again = [knocks.transform(3, i) for i in range(400)]
     assert all((a is None and b is None) or np.array_equal(a, b) for a, b in zip(hits, again))
+
+
+def test_recovery_refuses_mirror_solutions_that_fit_alike():
+    """A symmetric scene: the truth and its 180 deg twin fit alike; neither is picked."""
+    turn = make_pose(Rotation.from_euler("z", 180, degrees=True).as_matrix(), np.zeros(3))
+    truth = Alignment(make_pose(np.eye(3), [1.0, 0, 0]), 0.55, "recovery:0")
+    twin = Alignment(turn @ truth.relative, 0.53, "recovery:180")
+    near = Alignment(make_pose(Rotation.from_euler("z", 60, degrees=True).as_matrix(), [1.0, 0, 0]), 0.54, "model")
+    assert mirror_twin([truth, twin], truth, 0.05) is twin
+    assert mirror_twin([truth, near], truth, 0.05) is None  # 60 deg apart: not a mirror
+    assert mirror_twin([truth, Alignment(twin.relative, 0.3, "x")], truth, 0.05) is None  # fits far worse

@@ -20,7 +20,7 @@ from typing import Callable
 import numpy as np
 
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.geometry import adjoint
+from pointdifformer_ros.geometry import adjoint, invert
 from pointdifformer_ros.model.worker import LocalModel, ModelOutcome, ModelProcess
 from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, PreparedScan, RefinementConfig
 from pointdifformer_ros.preprocess import PreprocessConfig
@@ -50,6 +50,9 @@ class PipelineConfig:
     # translation condition number above which the geometry counts as degenerate: replay medians
     # (metrics.json condition_median) 8.9 on real KITTI, 93.5 on the simulated highway, 166 in the corridor
     degenerate_condition: float = 150.0
+    # above this (weakly constrained geometry) scan-to-scan GICP's step is tried beside KISS-ICP's:
+    # replay medians 9 in streets, 94 on the simulated highway (25 -> 7 cm RMSE), 175 in the corridor
+    slide_condition: float = 30.0
     # the model in its own process, on another core beside the refinement (refinement map, a model file);
     # false: one after the other in this process
     model_process: bool = True
@@ -101,6 +104,7 @@ class PipelineStats:
     map_restarts: int = 0  # no candidate fitted: map rebuilt from the scan
     recoveries: int = 0  # yaw-hypothesis recovery runs
     recovery_ms: float = 0.0
+    mirrors: int = 0  # recoveries refused: mirror solutions fitted alike (a symmetric scene)
     degenerate: int = 0
 
 
@@ -239,33 +243,47 @@ class OdometryPipeline:
             refiner.restart_map(scan, fallback)
             self.stats.map_restarts += 1
             cov = np.diag([1.0] * 3 + [0.1] * 3)  # nothing fitted: a weak constraint, not a confident one
-            reason = (f"no initial guess fits (best fit {best.fit:.2f} < min_fit {c.min_fit}); map rebuilt from "
+            why = ("mirror solutions fit alike" if best.candidate == "mirror"
+                   else f"best fit {best.fit:.2f} < min_fit {c.min_fit}")
+            reason = (f"no initial guess fits ({why}); map rebuilt from "
                       f"this scan, pose continued from the {'model' if model_rel is not None else 'velocity'} estimate")
             return self._commit(stamp, reason, encoded, fallback, best.fit, cov, "fallback", model_rel, dt, timings)
         if fine is None:
             fine = best if best is step else refiner.fine(scan, best)
             if fine.fit < best.fit - c.tie or not c.same_basin(fine.relative, best.relative):
                 fine = best  # the map pulled it away from a better scan fit: keep the coarse estimate
-        cov, condition = refiner.covariance(fine, [a for a in alignments if a is not best])
         smooth = c.same_basin(prediction, fine.relative)
+        if not smooth and scan.deskewed:  # deskewed with the prior's velocity in a frame the scan does not have
+            scan, fine = self._deskew_again(scan, fine, points, times)
+        cov, condition = refiner.covariance(fine, [a for a in alignments if a is not best])
         refiner.accept(scan, fine.relative, dt, prediction, smooth)
         timings["refine"] = (time.perf_counter() - t2) * 1e3
         return self._commit(stamp, event, encoded, fine.relative, fine.fit, cov, best.candidate.split(":")[0],
                             model_rel, dt, timings, condition)
 
     def _slide(self, scan: PreparedScan, step: Alignment, prediction: np.ndarray) -> Alignment:
-        """Where the geometry is degenerate (a corridor) the prior holds KISS-ICP's step back along the
-        free direction; scan-to-scan GICP slides along it. KISS-ICP's step from GICP's result is kept
-        when it fits as well (measured on the simulated corridor: 48 cm RMSE against 70 cm)."""
+        """Where the geometry constrains a direction weakly (a highway, a corridor) the prior holds
+        KISS-ICP's step back along it; scan-to-scan GICP slides along it. KISS-ICP's step from GICP's
+        result is kept when it fits as well (simulated corridor: 48 cm RMSE against 70 cm)."""
         assert self.refiner is not None
         c = self.config.refine
-        if self.refiner.covariance(step, [])[1] <= self.config.degenerate_condition:
+        if self.refiner.covariance(step, [])[1] <= self.config.slide_condition:
             return step
         slid = self.refiner.coarse(scan, prediction, step.candidate)
         if c.same_basin(prediction, slid.relative):
             return step
         moved = self.refiner.fine(scan, slid)
         return moved if moved.fit >= step.fit - c.tie and c.same_basin(moved.relative, slid.relative) else step
+
+    def _deskew_again(self, scan: PreparedScan, found: Alignment, points: np.ndarray,
+                      times: np.ndarray | None) -> tuple[PreparedScan, Alignment]:
+        """After an abrupt motion (a knock: 180 deg smeared a simulated scan by ~0.4 m) the scan is
+        deskewed again with the velocity expressed in the frame just found, and refined from there."""
+        refiner, c = self.refiner, self.config.refine
+        assert refiner is not None
+        redone = refiner.prepare(points, times, adjoint(invert(found.relative)) @ refiner.deskew_velocity)
+        again = refiner.fine(redone, refiner.coarse(redone, found.relative, found.candidate))
+        return (redone, again) if again.fit >= found.fit - c.tie else (scan, found)
 
     def _recover(self, scan: PreparedScan, points: np.ndarray, alignments: list[Alignment]) -> Alignment:
         """No primary guess fits: the model on the scan turned by each recovery yaw, each refined coarse."""
@@ -277,7 +295,11 @@ class OdometryPipeline:
             alignments.append(self.refiner.coarse(scan, guess, f"recovery:{yaw:g}"))
         self.stats.recoveries += 1
         self.stats.recovery_ms += (time.perf_counter() - t0) * 1e3
-        return _best(alignments, cfg.refine.tie)
+        best = _best(alignments, cfg.refine.tie)
+        if mirror_twin(alignments, best, cfg.refine.ambiguity) is not None:
+            self.stats.mirrors += 1
+            return Alignment(best.relative, 0.0, "mirror")  # a symmetric scene: refuse to pick, fall back
+        return best
 
     # ---------------------------------------------------------------- bookkeeping
 
@@ -318,6 +340,17 @@ class OdometryPipeline:
         if gap > 0 and stamp - last > gap:
             return f"time jump of {stamp - last:.3f} s > max_time_gap {gap} s; odometry reset"
         return None
+
+
+def mirror_twin(alignments: list[Alignment], best: Alignment, ambiguity: float) -> Alignment | None:
+    """An alignment that fits about as well as ``best`` (within ``ambiguity``) but is turned more
+    than 90 deg of yaw from it: the mirror solution of a nearly symmetric scene, or None."""
+    yaw = np.degrees(np.arctan2(best.relative[1, 0], best.relative[0, 0]))
+    for other in alignments:
+        turn = np.degrees(np.arctan2(other.relative[1, 0], other.relative[0, 0])) - yaw
+        if other.fit >= best.fit - ambiguity and abs((turn + 180.0) % 360.0 - 180.0) > 90.0:
+            return other
+    return None
 
 
 def _best(alignments: list[Alignment], tie: float) -> Alignment:

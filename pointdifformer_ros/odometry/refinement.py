@@ -94,6 +94,7 @@ class PreparedScan:
     cloud: object  # small_gicp.PointCloud with covariances
     tree: object  # small_gicp.KdTree over cloud
     probe: np.ndarray  # subset of cloud points for the fit score
+    deskewed: bool = False  # motion-corrected with a nonzero velocity
 
 
 @dataclass
@@ -200,18 +201,20 @@ class MapRefiner:
         tree = self._sg.KdTree(cloud, num_threads=c.num_threads)
         self._sg.estimate_covariances(cloud, tree, num_neighbors=c.num_neighbors, num_threads=c.num_threads)
         probe = cloud_points[:: max(1, len(cloud_points) // 2000)]
-        return PreparedScan(frame, map_points, source, cloud, tree, probe)
+        return PreparedScan(frame, map_points, source, cloud, tree, probe, bool(stamps.size and np.any(velocity)))
 
     def predict(self, dt: float) -> np.ndarray:
         """Constant-velocity prediction of the relative motion over ``dt`` seconds."""
         return se3_exp(self.velocity * dt)
 
-    def coarse(self, scan: PreparedScan, guess: np.ndarray, candidate: str) -> Alignment:
-        """Wide-gate scan-to-scan GICP from ``guess`` (relative to the last accepted scan)."""
+    def coarse(self, scan: PreparedScan, guess: np.ndarray, candidate: str,
+               gates: tuple[float, ...] | None = None) -> Alignment:
+        """Wide-gate scan-to-scan GICP from ``guess`` (relative to the last accepted scan), through
+        ``gates`` (default ``coarse_gates``)."""
         c = self.config
         assert self.previous is not None
         start = nearest_rotation(guess)
-        for gate in c.coarse_gates:  # coarse to fine: the first gate admits the guess's error
+        for gate in gates or c.coarse_gates:  # coarse to fine: the first gate admits the guess's error
             result = self._sg.align(self.previous.cloud, scan.cloud, self.previous.tree, init_T_target_source=start,
                                     registration_type="GICP", max_correspondence_distance=gate,
                                     max_iterations=c.coarse_iterations, num_threads=c.num_threads)
