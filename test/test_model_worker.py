@@ -14,7 +14,7 @@ from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
 @pytest.fixture(scope="module")
 def frames():
-    return list(simulate_sequence(SimConfig(preset="urban", sensor="hdl64", frames=4, seed=4244, traffic=False)))
+    return list(simulate_sequence(SimConfig(preset="urban", sensor="hdl64", frames=5, seed=4244, traffic=False)))
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +59,20 @@ def test_the_process_answers_as_this_process_does(frames, registrar, one_thread)
         child.close()
     with pytest.raises(RuntimeError, match="model process has stopped"):
         child.start(frames[2].points, registrar.preprocess, [0], None)
+
+
+def test_a_killed_model_process_is_started_again_and_the_odometry_goes_on(frames, registrar):
+    pipeline = OdometryPipeline(registrar, PipelineConfig(preprocess=registrar.preprocess))
+    try:
+        steps = [pipeline.process(f.stamp, f.points, f.time) for f in frames[:2]]
+        pipeline._model._process.kill()  # out of memory, say
+        pipeline._model._process.wait()
+        steps += [pipeline.process(f.stamp, f.points, f.time) for f in frames[2:]]
+    finally:
+        pipeline.close()
+    assert pipeline.stats.model_restarts == 1 and pipeline.stats.resets == 0
+    assert not any(s.first for s in steps[1:]) and steps[2].model_relative is None  # the velocity guess went on
+    assert steps[-1].model_relative is not None  # the new process has the previous scan's encodings again
 
 
 def test_a_missing_model_file_is_a_one_line_error(tmp_path):

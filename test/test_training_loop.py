@@ -296,3 +296,20 @@ def test_global_distribution_resumes_exactly_and_validates_bias_per_motion(data_
     bins = val["tx_bias_by_motion_cm"]
     assert sum(b["pairs"] for b in bins.values()) == val["pairs"]
     assert 0.0 <= val["rr_5deg_1m"] <= 1.0 and val["tx_bias_cm"] is not None
+
+
+def test_validate_only_scores_given_weights_and_trains_nothing(data_root, tmp_path):
+    """--validate-only: the held-out validation of a checkpoint, the same numbers as at the end of its run."""
+    run = _run(data_root, tmp_path, "v_run", steps=2)
+    ckpt = tmp_path / "v_run" / "checkpoints" / "last.pt"
+    raw = _config(data_root, tmp_path / "cache")
+    cfg = config_from_dict(raw)
+    again = train(cfg, RunOptions(out=tmp_path / "v_only", resume=ckpt, device="cpu", progress=False,
+                                  validate_only=True))
+    assert again.step == 2 and not again.losses
+    assert again.val["rte_norm_rmse_cm"] == pytest.approx(run.val["rte_norm_rmse_cm"], rel=1e-6)
+    written = json.loads((tmp_path / "v_only" / "val" / "step_0000002.json").read_text())
+    assert written["weights"] == str(ckpt) and not (tmp_path / "v_only" / "checkpoints" / "last.pt").exists()
+    config = tmp_path / "c.yaml"
+    config.write_text(json.dumps(raw))
+    assert cli_main(["train", "--config", str(config), "--out", str(tmp_path / "x"), "--validate-only"]) == 2

@@ -99,6 +99,10 @@ def _raise(error: Exception) -> Any:
     raise error
 
 
+class ModelProcessError(RuntimeError):
+    """The model process has stopped (killed, out of memory, crashed)."""
+
+
 class ModelProcess:
     """The model step in a child process with its own copy of the artifact (``path``), so that it
     runs on another core while the refinement runs here. ``start`` returns at once. Encodings stay
@@ -160,13 +164,13 @@ class ModelProcess:
         try:
             self._conn.send(message)
         except OSError:
-            raise RuntimeError(f"the model process has stopped (exit code {self._process.poll()})") from None
+            raise ModelProcessError(f"the model process has stopped (exit code {self._process.poll()})") from None
 
     def _receive(self) -> Any:
         try:
             kind, payload = self._conn.recv()
         except (EOFError, OSError):
-            raise RuntimeError(f"the model process has stopped (exit code {self._process.poll()})") from None
+            raise ModelProcessError(f"the model process has stopped (exit code {self._process.poll()})") from None
         if kind == "ok":
             return payload
         raise {"scan": ScanError, "user": UserError}.get(kind, RuntimeError)(payload)

@@ -13,6 +13,7 @@ random sampling happened to keep, and that part averages out (K times the model'
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -21,12 +22,12 @@ import numpy as np
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import adjoint, invert
-from pointdifformer_ros.model.worker import LocalModel, ModelOutcome, ModelProcess
+from pointdifformer_ros.model.worker import LocalModel, ModelOutcome, ModelProcess, ModelProcessError
 from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, PreparedScan, RefinementConfig
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.registration import Registrar
 
-
+LOG = logging.getLogger(__name__)
 MAX_SAMPLINGS = 16
 REFINEMENTS = ("map", "none")
 INITIAL_GUESSES = ("auto", "model", "velocity")
@@ -105,6 +106,7 @@ class PipelineStats:
     recoveries: int = 0  # yaw-hypothesis recovery runs
     recovery_ms: float = 0.0
     mirrors: int = 0  # recoveries refused: mirror solutions fitted alike (a symmetric scene)
+    model_restarts: int = 0  # the model process stopped and was started again
     degenerate: int = 0
 
 
@@ -160,6 +162,8 @@ class OdometryPipeline:
         untouched) when the scan cannot be used."""
         event = self._check_stamp(stamp)
         first = event is not None or self._previous_stamp is None
+        if not first and self._previous is None and (self.refiner is None or self.config.initial_guess == "model"):
+            event, first = "the model's encodings were lost (its process was restarted); odometry reset", True
         dt = None if first else stamp - self._previous_stamp  # type: ignore[operator]
         timings: dict[str, float] = {}
         if self.refiner is None:
@@ -178,14 +182,30 @@ class OdometryPipeline:
     def _start_model(self, points: np.ndarray, first: bool) -> Callable[[], ModelOutcome]:
         assert self._model is not None
         seeds = range(self.config.seed, self.config.seed + self.config.samplings)
-        return self._model.start(points, self.config.preprocess, seeds, None if first else self._previous)
+        try:
+            return self._model.start(points, self.config.preprocess, seeds, None if first else self._previous)
+        except ModelProcessError as exc:
+            self._restart_model(exc)
+            return self._model.start(points, self.config.preprocess, seeds, None)
 
-    @staticmethod
-    def _model_result(pending: Callable[[], ModelOutcome], timings: dict[str, float]) -> tuple[object, np.ndarray | None,
-                                                                                              float]:
+    def _restart_model(self, exc: ModelProcessError) -> None:
+        """A fresh model process; the old one's encodings are gone, so the next scan has no previous one."""
+        assert self._model is not None
+        LOG.warning("%s; starting a new one", exc)
+        self._model.close()
+        self._model = self._executor(self.registrar)
+        self._previous = None
+        self.stats.model_restarts += 1
+
+    def _model_result(self, pending: Callable[[], ModelOutcome],
+                      timings: dict[str, float]) -> tuple[object, np.ndarray | None, float]:
         """(encodings handle, relative or None, quality) of a started model step."""
         t0 = time.perf_counter()
-        outcome = pending()
+        try:
+            outcome = pending()
+        except ModelProcessError as exc:
+            self._restart_model(exc)
+            raise ScanError(f"{exc} during this scan; a new one is started") from None
         timings.update(outcome.timings_ms)
         timings["model_wait"] = (time.perf_counter() - t0) * 1e3
         return outcome.handle, outcome.relative, outcome.quality

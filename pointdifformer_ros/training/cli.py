@@ -60,6 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=_positive_int, help="torch intra-op threads per process")
     parser.add_argument("--prepare-only", action="store_true", help="build the data cache, then stop")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--validate-only", action="store_true",
+                        help="validate the --init or --resume weights on data.val (RUN/val/step_*.json), train nothing")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -82,7 +84,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--init {args.init}: no such checkpoint")
     opts = RunOptions(out=args.out, resume=args.resume, device=args.device, threads=args.threads,
                       progress=not args.no_progress, prepare_only=args.prepare_only, init=args.init,
-                      stop_after=args.stop_after)
+                      stop_after=args.stop_after, validate_only=args.validate_only)
+    if args.validate_only and args.init is None and args.resume is None:
+        raise UserError("--validate-only needs the weights: --init MODEL_OR_CHECKPOINT or --resume CHECKPOINT")
     result = train(cfg, opts)
     if not result.main:  # under torchrun only rank 0 reports
         return 0
@@ -90,6 +94,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"data cache ready under {cfg.data.cache_dir or args.out / 'cache'}")
         return 0
     val = result.val or {}
+    if args.validate_only:
+        print(validation_summary(val))
+        return 0
     line = f"trained {result.step} steps in {result.wall_s:.0f} s -> {args.out / 'checkpoints' / 'last.pt'}"
     if val:
         line += (f"; val RTE RMSE {val.get('rte_norm_rmse_cm', float('nan')):.2f} cm, "
@@ -97,3 +104,17 @@ def run(args: argparse.Namespace) -> int:
                  f"recall(5deg,2m) {100 * (val.get('rr_5deg_2m') or 0):.1f} %")
     print(line)
     return 0
+
+
+def validation_summary(val: dict) -> str:
+    """Lines: the share within the refinement's basin (1 m, 5 deg) overall and per source, the forward bias."""
+    lines = [f"{val.get('pairs')} held-out pairs: {100 * (val.get('rr_5deg_1m') or 0):.1f} % within 1 m and 5 deg, "
+             f"forward bias {val.get('tx_bias_cm', float('nan')):+.1f} cm, t RMSE "
+             f"{val.get('rte_norm_rmse_cm', float('nan')):.1f} cm, r RMSE {val.get('rre_geodesic_rmse_deg', float('nan')):.2f} deg"]
+    for name, s in (val.get("per_source") or {}).items():
+        lines.append(f"  {name}: {100 * (s.get('rr_5deg_1m') or 0):.1f} % of {s['pairs']} pairs, "
+                     f"bias {s.get('tx_bias_cm', float('nan')):+.1f} cm")
+    bins = val.get("tx_bias_by_motion_cm") or {}
+    lines.append("  forward bias by true motion: " + ", ".join(
+        f"{k} {b['tx_bias_cm']:+.0f} cm" for k, b in bins.items() if b.get("tx_bias_cm") is not None))
+    return "\n".join(lines)

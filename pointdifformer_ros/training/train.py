@@ -61,6 +61,7 @@ class RunOptions:
     prepare_only: bool = False
     init: Path | None = None  # start from these weights, a checkpoint or a .pt2 model (not a resume: step 0)
     stop_after: int | None = None  # end the run at this step; the schedule still spans max_steps
+    validate_only: bool = False  # validate the --init or --resume weights, write RUN/val/, train nothing
 
 
 @dataclass
@@ -304,7 +305,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
     init = load_init_weights(opts.init) if opts.init else None
     error = None
     if info.is_main:
-        if resume is None and (ckpt_dir / "last.pt").exists() and not opts.prepare_only:
+        if resume is None and (ckpt_dir / "last.pt").exists() and not (opts.prepare_only or opts.validate_only):
             error = f"{out} already holds a run; pass --resume {ckpt_dir / 'last.pt'} or choose another --out"
         else:
             for d in (out, ckpt_dir, out / "val"):
@@ -376,6 +377,15 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
             torch.cuda.set_rng_state_all(resume["extra"]["rng"]["cuda"])
         if state["batch"] >= per_epoch:  # the checkpoint closed an epoch
             state["epoch"], state["batch"] = state["epoch"] + 1, 0
+    if opts.validate_only:
+        if val_loader is None:
+            raise UserError("--validate-only: the config has no data.val")
+        val = validate(module, val_loader, device, info, [s.name for s in val_seqs], pair_source,
+                       progress=opts.progress and info.is_main)
+        if info.is_main:
+            atomic_write_json(out / "val" / f"step_{state['step']:07d}.json",
+                              {"step": state["step"], "weights": str(opts.init or opts.resume), **val})
+        return TrainResult(step=state["step"], epoch=state["epoch"], val=val, main=info.is_main)
     train_module: nn.Module = module
     if info.enabled:
         train_module = nn.parallel.DistributedDataParallel(
