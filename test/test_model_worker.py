@@ -75,6 +75,22 @@ def test_a_killed_model_process_is_started_again_and_the_odometry_goes_on(frames
     assert steps[-1].model_relative is not None  # the new process has the previous scan's encodings again
 
 
+def test_with_the_model_as_the_only_guess_a_lost_process_restarts_the_chain(frames, registrar):
+    pipeline = OdometryPipeline(registrar, PipelineConfig(preprocess=registrar.preprocess, initial_guess="model"))
+    try:
+        steps = [pipeline.process(f.stamp, f.points, f.time) for f in frames[:2]]
+        pipeline._model._process.kill()
+        pipeline._model._process.wait()
+        with pytest.raises(ScanError):  # no guess for this scan: skipped, nothing changed
+            pipeline.process(frames[2].stamp, frames[2].points, frames[2].time)
+        restarted = pipeline.process(frames[3].stamp, frames[3].points, frames[3].time)
+        after = pipeline.process(frames[4].stamp, frames[4].points, frames[4].time)
+    finally:
+        pipeline.close()
+    assert restarted.first and "model's encodings were lost" in restarted.event and pipeline.stats.resets == 1
+    assert after.candidate in ("model", "model+velocity") and not after.first and steps[1].candidate != "first"
+
+
 def test_a_missing_model_file_is_a_one_line_error(tmp_path):
     with pytest.raises(UserError, match="bad.pt2"):
         ModelProcess(str(tmp_path / "bad.pt2"))

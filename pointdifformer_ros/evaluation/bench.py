@@ -187,28 +187,27 @@ def _random_artifact(config: dict[str, Any] | None, n: int, out_dir: Path) -> Pa
 
 def measure_pipeline(registrar: Any, raws: list[np.ndarray], warmup: int) -> dict[str, Any]:
     """The whole default odometry pipeline (model + map refinement) and KISS-ICP's own loop on the
-    same scans (10 Hz stamps): per-scan wall time and the pipeline's stages."""
+    same scans (10 Hz stamps), scan by scan in turn so that both see the machine in the same state:
+    per-scan wall time and the pipeline's stages."""
     from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
     from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 
     pipeline = OdometryPipeline(registrar, PipelineConfig(max_time_gap=0.0, reset_on_backwards=False,
                                                           preprocess=registrar.preprocess))
-    totals, stages = [], []
+    kiss = ScanToMapOdometry("kiss-icp")
+    totals, stages, kiss_ms = [], [], []
     try:
         for i, raw in enumerate(raws):
             t0 = time.perf_counter()
             step = pipeline.process(0.1 * i, raw)
+            t1 = time.perf_counter()
+            kiss.step(raw)
             if i > warmup:
-                totals.append((time.perf_counter() - t0) * 1e3)
+                totals.append((t1 - t0) * 1e3)
+                kiss_ms.append((time.perf_counter() - t1) * 1e3)
                 stages.append(step.timings_ms)
     finally:
         pipeline.close()
-    kiss, kiss_ms = ScanToMapOdometry("kiss-icp"), []
-    for i, raw in enumerate(raws):
-        t0 = time.perf_counter()
-        kiss.step(raw)
-        if i > warmup:
-            kiss_ms.append((time.perf_counter() - t0) * 1e3)
     keys = sorted({k for row in stages for k in row})
     return {"pipeline_ms_per_scan": statistics.median(totals),
             "pipeline_stages_ms": {k: statistics.median(row.get(k, 0.0) for row in stages) for k in keys},

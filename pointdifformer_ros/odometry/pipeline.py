@@ -52,7 +52,7 @@ class PipelineConfig:
     # (metrics.json condition_median) 8.9 on real KITTI, 93.5 on the simulated highway, 166 in the corridor
     degenerate_condition: float = 150.0
     # above this (weakly constrained geometry) scan-to-scan GICP's step is tried beside KISS-ICP's:
-    # replay medians 9 in streets, 94 on the simulated highway (25 -> 7 cm RMSE), 175 in the corridor
+    # replay medians 9 in streets, 94 on the simulated highway (25 -> 6 cm RMSE), 177 in the corridor
     slide_condition: float = 30.0
     # the model in its own process, on another core beside the refinement (refinement map, a model file);
     # false: one after the other in this process
@@ -216,8 +216,10 @@ class OdometryPipeline:
                       first: bool, dt: float | None, timings: dict[str, float]) -> StepResult:
         refiner, cfg, c = self.refiner, self.config, self.config.refine
         assert refiner is not None
+        t_start = time.perf_counter()
         pending = self._start_model(points, first) if self._model is not None else None  # runs beside what follows
         t0 = time.perf_counter()
+        timings["model_start"] = (t0 - t_start) * 1e3
         scan = refiner.prepare(points, times, np.zeros(6) if first else refiner.deskew_velocity)
         timings["prepare"] = (time.perf_counter() - t0) * 1e3
         prediction = np.eye(4) if first else refiner.predict(float(dt))  # type: ignore[arg-type]
@@ -284,7 +286,7 @@ class OdometryPipeline:
     def _slide(self, scan: PreparedScan, step: Alignment, prediction: np.ndarray) -> Alignment:
         """Where the geometry constrains a direction weakly (a highway, a corridor) the prior holds
         KISS-ICP's step back along it; scan-to-scan GICP slides along it. KISS-ICP's step from GICP's
-        result is kept when it fits as well (simulated corridor: 48 cm RMSE against 70 cm)."""
+        result is kept when it fits as well (simulated corridor: 55 cm RMSE against 70 cm)."""
         assert self.refiner is not None
         c = self.config.refine
         if self.refiner.covariance(step, [])[1] <= self.config.slide_condition:
