@@ -230,5 +230,8 @@ def _serve(conn: Any, path: str, device: str, precision: str, threads: int) -> N
 
 
 if __name__ == "__main__":
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent closes this one
     _fd, _path, _device, _precision, _threads = sys.argv[1:6]
     _serve(Connection(int(_fd)), _path, _device, _precision, int(_threads))
