@@ -100,6 +100,7 @@ def offline(sim_bag, model_path, model_points):
             poses.append(result.pose)
     finally:
         torch.set_num_threads(threads)
+        pipeline.close()
     return stamps, np.array(poses), float(np.median(seconds))
 
 

@@ -93,7 +93,10 @@ def test_the_model_rescues_a_knock_that_the_motion_prior_cannot(urban, model, ya
     alone, truths = _run(OdometryPipeline(None, PipelineConfig(initial_guess="velocity")), frames, knocks)
     assert alone[8].candidate == "fallback" and _errors(alone[8].relative, truths[8])[1] > yaw - 1
     pipeline = OdometryPipeline(model, PipelineConfig())
-    both, _ = _run(pipeline, frames, knocks)
+    try:
+        both, _ = _run(pipeline, frames, knocks)
+    finally:
+        pipeline.close()
     translation, rotation = _errors(both[8].relative, truths[8])
     assert translation < 0.3 and rotation < 1.0
     assert both[8].candidate == rescuer and both[8].model_relative is not None

@@ -76,7 +76,10 @@ def test_replay_runs_exactly_the_shared_pipeline(model_path, kitti_root, tmp_pat
                             max_time_gap=0.0, reset_on_backwards=False)
     pipe = OdometryPipeline(reg, config)
     frames = list(open_sequence(kitti_root))
-    direct = np.stack([frames[0].pose @ pipe.process(f.stamp, f.points).pose for f in frames])
+    try:
+        direct = np.stack([frames[0].pose @ pipe.process(f.stamp, f.points).pose for f in frames])
+    finally:
+        pipe.close()
     np.testing.assert_allclose(written, direct[:, :3, :], atol=1e-9)
 
 
