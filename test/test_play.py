@@ -170,13 +170,20 @@ def test_loop_runs_until_ctrl_c(bag):
     recorder = Recorder()
     try:
         recorder.subscribe(PointCloud2, POINTS_TOPIC)
+        # a shell runs a background job (`make test &`) with SIGINT ignored, and Python keeps an inherited
+        # ignore: give the player the default disposition a terminal's Ctrl-C meets
         proc = subprocess.Popen([*cli_command(), "play", str(bag), "--loop", "--rate", "4"],
-                                env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         try:
             looped = recorder.wait_for(lambda: len(recorder.got(POINTS_TOPIC)) > N_SCANS + 2, 30)
         finally:
             proc.send_signal(signal.SIGINT)
-            _, err = proc.communicate(timeout=20)
+            try:
+                _, err = proc.communicate(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()  # never leave a looping player behind
+                raise
         stamps = [stamp_ns(m) for m in recorder.got(POINTS_TOPIC)]
     finally:
         recorder.close()
