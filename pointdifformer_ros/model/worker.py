@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import make_pose
@@ -63,8 +64,7 @@ def yaw_hypotheses(registrar: Registrar, points: np.ndarray, preprocess: Preproc
     sampled = preprocess_samplings(points, preprocess, [seed])[0]
     out = []
     for yaw in yaws_deg:
-        c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
-        turn = make_pose(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
+        turn = make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))
         reg = registrar.register(previous[0], registrar.encode((sampled @ turn[:3, :3].T).astype(np.float32)))
         if reg.valid and np.isfinite(reg.rotation).all() and np.isfinite(reg.translation).all():
             out.append((float(yaw), make_pose(reg.rotation, reg.translation) @ turn))
