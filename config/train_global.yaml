@@ -80,6 +80,11 @@ data:
     - sim: {preset: highway, sensor: mid360, trajectory: "boreas:boreas-2021-09-02-11-42:2000", frames: 25,
             seed: 9100}
     - sim: {preset: corridor, sensor: vlp16, trajectory: random, frames: 25, seed: 9200}
+    # the other sensors in the urban scene too, so that a per-sensor share compares sensors, not scenes
+    - sim: {preset: urban, sensor: os1-64, trajectory: "kitti:07:200", frames: 25, seed: 9020}
+    - sim: {preset: urban, sensor: alpha128, trajectory: "kitti:07:300", frames: 25, seed: 9030}
+    - sim: {preset: urban, sensor: mid360, trajectory: "kitti:07:850", frames: 25, seed: 9040}
+    - sim: {preset: urban, sensor: vlp16, trajectory: "kitti:07:950", frames: 25, seed: 9050}
   val_gaps: [1, 5, 10, 15]
   val_motion_ratio: 1.0
 

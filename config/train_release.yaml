@@ -75,9 +75,8 @@ data:
     - sim: {preset: highway, sensor: hdl64, trajectory: "boreas:boreas-2021-09-02-11-42", frames: 50, seed: 9100,
             starts: [2000]}
     - sim: {preset: corridor, sensor: hdl64, trajectory: random, frames: 50, seed: 9200}
-    # the real KITTI scans, frames 10-15 (where scans and ground truth agree, see ../shared/data/README.md):
-    # sim-to-real transfer, per source in RUN_DIR/val/step_*.json
-    - {path: ../../shared/data/kitti_odometry, sequence: "00", start: 10, limit: 6, name: kitti-real-10-15}
+    # No real scans: they are test data only (never training, validation or checkpoint selection). The
+    # shipped weights were chosen with the real KITTI frames 10-15 in this list as well (MODEL_CARD.md).
 
 augment:                     # applied to the raw scan before preprocessing, per augmented variant
   noise: {prob: 0.5, sigma: [0.0, 0.3]}   # covers the model card's sigma = 0.25 m evaluation

@@ -31,7 +31,6 @@ class Registrar(Protocol):
         """Pose of the current scan in the previous scan's frame."""
 
 
-
 def average_registrations(regs: list[Registration]) -> np.ndarray:
     """4x4 mean of rigid transforms: mean translation, rotation = the chordal mean (the rotation
     nearest the mean matrix, by SVD). Exact for one registration."""
@@ -40,3 +39,22 @@ def average_registrations(regs: list[Registration]) -> np.ndarray:
     u, _, vt = np.linalg.svd(np.mean([r.rotation for r in regs], axis=0))
     flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
     return make_pose(u @ flip @ vt, np.mean([r.translation for r in regs], axis=0))
+
+
+def register_passes(registrar: Registrar, previous: object, current: object, points: np.ndarray,
+                    passes: int = 1) -> Registration:
+    """The registration of ``current`` (encoded from ``points``) against ``previous``, applied ``passes``
+    times: each further pass registers the current scan moved by the estimate so far and composes the
+    correction, since a learned registrar is most accurate on small motions. Stops at an invalid pass."""
+    reg = registrar.register(previous, current)
+    for _ in range(passes - 1):
+        if not reg.valid:
+            break
+        pose = make_pose(reg.rotation, reg.translation)
+        moved = (np.asarray(points, dtype=np.float64) @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
+        step = registrar.register(previous, registrar.encode(moved))
+        if not step.valid:
+            break
+        total = make_pose(step.rotation, step.translation) @ pose
+        reg = Registration(total[:3, :3], total[:3, 3], step.quality, True)
+    return reg

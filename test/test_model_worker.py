@@ -113,3 +113,21 @@ def test_the_pipeline_runs_the_model_beside_the_refinement(frames, registrar, on
 def test_model_threads_must_be_a_positive_integer():
     with pytest.raises(UserError, match="model_threads"):
         PipelineConfig(model_threads=0)
+
+
+
+def test_model_passes_run_alike_in_the_process_and_move_the_estimate(frames, registrar, one_thread):
+    """Two passes: the process and this process agree, and the second pass changes the first pass's
+    answer (it registers the scan moved by it)."""
+    local, child = LocalModel(registrar), ModelProcess(str(registrar.path), "cpu", "float32", threads=1)
+    pre, answers = registrar.preprocess, {}
+    try:
+        for name, executor in (("local", local), ("child", child)):
+            first = executor.start(frames[0].points, pre, [0], None)()
+            for passes in (1, 2):
+                answers[name, passes] = executor.start(frames[2].points, pre, [0], first.handle, passes)().relative
+                first = executor.start(frames[0].points, pre, [0], None)()  # the child keeps only the last two
+    finally:
+        child.close()
+    np.testing.assert_allclose(answers["child", 2], answers["local", 2], atol=1e-5)
+    assert np.abs(answers["local", 2][:3, 3] - answers["local", 1][:3, 3]).max() > 1e-3

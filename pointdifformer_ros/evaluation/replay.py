@@ -32,7 +32,7 @@ from pointdifformer_ros.evaluation.robustness import PAPER_CROP_BOX, PAPER_NOISE
 from pointdifformer_ros.evaluation.runner import (MODEL_METHOD, MODEL_ONLY_METHOD, MethodRun, OdometryMethod,
                                                   PipelineMethod, ScanToMapMethod, add_pipeline_stats,
                                                   evaluate_run, replay_pipeline_config, run_all, run_method)
-from pointdifformer_ros.odometry.pipeline import INITIAL_GUESSES, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig
+from pointdifformer_ros.odometry.pipeline import INITIAL_GUESSES, MAX_PASSES, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig
 from pointdifformer_ros.optional import require
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.simulator import demo
@@ -142,6 +142,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--seed", type=int, default=0, help="seed for point sampling and perturbations")
     out.add_argument("--samplings", type=int, default=PipelineConfig.samplings,
                      help="model: K samplings per scan, registrations averaged (default %(default)s; cost x K)")
+    out.add_argument("--model-passes", type=int, default=PipelineConfig.model_passes,
+                     help="model: passes per pair, each on the scan moved by the estimate so far "
+                          "(default %(default)s; cost x passes)")
     out.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -222,11 +225,15 @@ def run(args: argparse.Namespace) -> int:
     names = _method_names(args)
     if not 1 <= args.samplings <= MAX_SAMPLINGS:
         raise UserError(f"--samplings must be in [1, {MAX_SAMPLINGS}], got {args.samplings}")
-    config = replay_pipeline_config(None, args.seed, args.samplings, args.refinement, args.initial_guess)
+    if not 1 <= args.model_passes <= MAX_PASSES:
+        raise UserError(f"--model-passes must be in [1, {MAX_PASSES}], got {args.model_passes}")
+    config = replay_pipeline_config(None, args.seed, args.samplings, args.refinement, args.initial_guess,
+                                    args.model_passes)
     registrar, model_pre, model_info = (None, None, None)
     if MODEL_METHOD in names and config.uses_model:  # before the input: a missing model fails before a demo simulation
         registrar, model_pre, model_info = _load_model(args)
-        model_info.update(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess)
+        model_info.update(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess,
+                          model_passes=args.model_passes)
     factory, input_info = _open_input(args)
     reader = factory()
     cuda = (args.device if registrar is None else registrar.device).startswith("cuda")

@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import make_pose
 from pointdifformer_ros.preprocess import PreprocessConfig, preprocess_samplings
-from pointdifformer_ros.registration import Registrar, average_registrations
+from pointdifformer_ros.registration import Registrar, average_registrations, register_passes
 
 
 @dataclass
@@ -39,8 +39,10 @@ class ModelOutcome:
 
 
 def model_step(registrar: Registrar, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
-               previous: list[object] | None) -> tuple[list[object], np.ndarray | None, float, dict[str, float]]:
-    """Sample, encode and (with a previous scan's encodings) register: (encodings, relative, quality, ms)."""
+               previous: list[object] | None,
+               passes: int = 1) -> tuple[list[object], np.ndarray | None, float, dict[str, float]]:
+    """Sample, encode and (with a previous scan's encodings) register, ``passes`` times
+    (:func:`register_passes`): (encodings, relative, quality, ms)."""
     t0 = time.perf_counter()
     sampled = preprocess_samplings(points, preprocess, seeds)
     t1 = time.perf_counter()
@@ -49,7 +51,7 @@ def model_step(registrar: Registrar, points: np.ndarray, preprocess: PreprocessC
     timings = {"preprocess": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3}
     if previous is None:
         return encoded, None, 0.0, timings
-    regs = [registrar.register(p, c) for p, c in zip(previous, encoded)]
+    regs = [register_passes(registrar, p, c, s, passes) for p, c, s in zip(previous, encoded, sampled)]
     timings["register"] = (time.perf_counter() - t2) * 1e3
     good = [r for r in regs if r.valid and np.isfinite(r.rotation).all() and np.isfinite(r.translation).all()]
     if not good:
@@ -78,10 +80,10 @@ class LocalModel:
         self.registrar = registrar
 
     def start(self, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
-              previous: Any) -> Callable[[], ModelOutcome]:
+              previous: Any, passes: int = 1) -> Callable[[], ModelOutcome]:
         """Run the step now; the returned callable gives its outcome (or raises its ScanError)."""
         try:
-            outcome = ModelOutcome(*model_step(self.registrar, points, preprocess, seeds, previous))
+            outcome = ModelOutcome(*model_step(self.registrar, points, preprocess, seeds, previous, passes))
         except ScanError as exc:
             error = exc
             return lambda: _raise(error)
@@ -125,12 +127,12 @@ class ModelProcess:
         self._receive()  # the model loaded (or its UserError)
 
     def start(self, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
-              previous: Any) -> Callable[[], ModelOutcome]:
+              previous: Any, passes: int = 1) -> Callable[[], ModelOutcome]:
         self._finish_pending()
         self._next += 1
         handle = self._next
         xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
-        self._send(("step", handle, xyz, preprocess, list(seeds), previous))
+        self._send(("step", handle, xyz, preprocess, list(seeds), previous, int(passes)))
         self._pending = True
 
         def result() -> ModelOutcome:
@@ -212,9 +214,9 @@ def _serve(conn: Any, path: str, device: str, precision: str, threads: int) -> N
             return
         try:
             if message[0] == "step":
-                _, handle, points, preprocess, seeds, previous = message
+                _, handle, points, preprocess, seeds, previous, passes = message
                 encoded, relative, quality, timings = model_step(registrar, points, preprocess, seeds,
-                                                                 encodings.get(previous))
+                                                                 encodings.get(previous), passes)
                 encodings = {k: v for k, v in encodings.items() if k == previous}
                 encodings[handle] = encoded
                 conn.send(("ok", (relative, quality, timings)))

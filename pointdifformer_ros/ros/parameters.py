@@ -12,7 +12,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from pointdifformer_ros.errors import UserError
-from pointdifformer_ros.odometry.pipeline import INITIAL_GUESSES, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig
+from pointdifformer_ros.odometry.pipeline import INITIAL_GUESSES, MAX_PASSES, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.ros.conversions import extrinsic_from_list
 
@@ -73,6 +73,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("model_process", _PIPE.model_process, "run the model in its own process beside the refinement "
               "(another core; with refinement map); false: one after the other in the node's process"),
     ParamSpec("model_threads", _PIPE.model_threads, "torch threads of the model process", int_range=(1, 256)),
+    ParamSpec("model_passes", _PIPE.model_passes, "model passes per pair, each registering the scan moved by "
+              "the estimate so far (cost x passes)", int_range=(1, MAX_PASSES)),
     ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
     ParamSpec("base_frame", "base_link", "robot frame the odometry is expressed for"),
     ParamSpec("lidar_frame", "", "LiDAR frame; empty = the cloud's header.frame_id"),
@@ -126,7 +128,8 @@ class _Settings:
         return PipelineConfig(preprocess=self.preprocess, seed=self.seed, samplings=self.samplings,
                               max_time_gap=self.max_time_gap, reset_on_backwards=self.reset_on_backwards,
                               refinement=self.refinement, initial_guess=self.initial_guess,
-                              model_process=self.model_process, model_threads=self.model_threads)
+                              model_process=self.model_process, model_threads=self.model_threads,
+                              model_passes=self.model_passes)
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> Any:

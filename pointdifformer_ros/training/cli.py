@@ -60,6 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=_positive_int, help="torch intra-op threads per process")
     parser.add_argument("--prepare-only", action="store_true", help="build the data cache, then stop")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--val-passes", type=_positive_int,
+                        help="override train.val_passes: model passes per validation pair (as model_passes)")
     parser.add_argument("--validate-only", action="store_true",
                         help="validate the --init or --resume weights on data.val (RUN/val/step_*.json), train nothing")
 
@@ -70,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, args.overrides)
     cfg = replace(cfg, max_steps=args.steps, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                  num_workers=args.workers)
+                  num_workers=args.workers, val_passes=args.val_passes)
     if args.seed is not None:
         cfg = dataclasses.replace(cfg, seed=args.seed)
     if args.num_points is not None:

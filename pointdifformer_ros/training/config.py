@@ -189,6 +189,7 @@ class OptimConfig:
     val_every: int = 0  # steps between extra mid-epoch validations (0: epoch ends only)
     val_batch_size: int = 8
     val_max_pairs: int | None = None
+    val_passes: int = 1  # model passes per validation pair (as the pipeline's model_passes)
     keep_epoch_checkpoints: bool = True
     tf32: bool = True  # CUDA only
     amp: str = "off"  # "bf16": forward and loss under bfloat16 autocast (CUDA or CPU); weights stay float32
@@ -444,6 +445,7 @@ def _validate(cfg: TrainConfig, source: str) -> None:
     _positive(t.val_every, f"{source}: train.val_every", allow_zero=True)
     _positive(t.val_batch_size, f"{source}: train.val_batch_size")
     _positive(t.val_max_pairs, f"{source}: train.val_max_pairs")
+    _positive(t.val_passes, f"{source}: train.val_passes")
     if t.amp not in ("off", "bf16"):
         raise _fail(f"{source}: train.amp", f"must be off or bf16, got {t.amp!r}")
     if t.select not in ("rmse", "basin"):

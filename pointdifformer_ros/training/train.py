@@ -381,7 +381,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
         if val_loader is None:
             raise UserError("--validate-only: the config has no data.val")
         val = validate(module, val_loader, device, info, [s.name for s in val_seqs], pair_source,
-                       progress=opts.progress and info.is_main)
+                       progress=opts.progress and info.is_main, passes=t.val_passes)
         if info.is_main:
             atomic_write_json(out / "val" / f"step_{state['step']:07d}.json",
                               {"step": state["step"], "weights": str(opts.init or opts.resume), **val})
@@ -423,7 +423,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
             return None
         ddp.average_buffers(module, info)
         val = validate(module, val_loader, device, info, [s.name for s in val_seqs], pair_source,
-                       progress=opts.progress and info.is_main)
+                       progress=opts.progress and info.is_main, passes=t.val_passes)
         if info.is_main:
             atomic_write_json(out / "val" / f"step_{state['step']:07d}.json",
                         {"step": state["step"], "epoch": state["epoch"] + 1, **val})

@@ -21,8 +21,10 @@ MOTION_BINS_M = (0.0, 0.5, 1.0, 2.0, 4.0, 7.0, math.inf)
 
 @torch.no_grad()
 def validate(module: torch.nn.Module, loader: DataLoader, device: torch.device, info: ddp.DistInfo,
-             names: list[str], pair_source: np.ndarray, progress: bool = False) -> dict[str, Any]:
-    """Relative-motion metrics (the replay tool's) on the validation pairs, gathered over ranks."""
+             names: list[str], pair_source: np.ndarray, progress: bool = False, passes: int = 1) -> dict[str, Any]:
+    """Relative-motion metrics (the replay tool's) on the validation pairs, gathered over ranks; with
+    ``passes`` > 1 each further pass registers the source moved by the estimate so far (the pipeline's
+    ``model_passes``; the loss is the first pass's)."""
     was_training = module.training
     module.eval()
     keys, est, gt, losses = [], [], [], []
@@ -34,9 +36,10 @@ def validate(module: torch.nn.Module, loader: DataLoader, device: torch.device, 
     for idx, batch in batches:
         batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
         loss, _, out = module(batch)
+        rotation, translation = iterate_passes(module.model, batch, out, passes)
         b = len(idx)
         e = torch.eye(4, dtype=torch.float64).repeat(b, 1, 1)
-        e[:, :3, :3], e[:, :3, 3] = out["rotation"].double().cpu(), out["translation"].double().cpu()
+        e[:, :3, :3], e[:, :3, 3] = rotation.double().cpu(), translation.double().cpu()
         g = torch.eye(4, dtype=torch.float64).repeat(b, 1, 1)
         g[:, :3, :3], g[:, :3, 3] = batch["rotation"].double().cpu(), batch["translation"].double().cpu()
         keys.append(idx.numpy())
@@ -60,6 +63,21 @@ def validate(module: torch.nn.Module, loader: DataLoader, device: torch.device, 
             per_source[name] = {"pairs": int(sel.sum()), **global_metrics(e[sel], g[sel])}
     result["per_source"] = per_source
     return result
+
+
+def iterate_passes(model: torch.nn.Module, batch: dict[str, torch.Tensor], first: dict[str, torch.Tensor],
+                   passes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(rotation [B,3,3], translation [B,3]) after ``passes`` passes, starting from the first pass's output;
+    a pair whose further pass is invalid keeps its estimate (as registration.register_passes)."""
+    rotation, translation = first["rotation"], first["translation"]
+    for _ in range(passes - 1):
+        moved = batch["src_points"] @ rotation.transpose(1, 2) + translation.unsqueeze(1)
+        out = model(moved, batch["src_hks"], batch["ref_points"], batch["ref_hks"])
+        ok = out["valid"].view(-1, 1)
+        rotation = torch.where(ok.unsqueeze(-1), out["rotation"] @ rotation, rotation)
+        translation = torch.where(ok, (out["rotation"] @ translation.unsqueeze(-1)).squeeze(-1) + out["translation"],
+                                  translation)
+    return rotation, translation
 
 
 def global_metrics(est: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
