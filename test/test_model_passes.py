@@ -91,15 +91,23 @@ def test_validation_passes_match_the_pipeline_passes(scans):
     """training.validation.iterate_passes (batched, torch) composes like registration.register_passes."""
     src, ref = scans
 
-    def model(s, _s_hks, r, _r_hks):
-        poses = [half_way(a.double().numpy(), b.double().numpy()) for a, b in zip(s, r)]
-        rot = torch.tensor(np.array([p[:3, :3] for p in poses]))
-        return {"rotation": rot, "translation": torch.tensor(np.array([p[:3, 3] for p in poses])),
-                "valid": torch.tensor([True] * len(poses))}
+    class HalfWayModel:
+        """PointDifformer's encode/register interface (the encoding: the points themselves)."""
+
+        def encode(self, points, _hks):
+            return points
+
+        def register(self, s, _s_encoded, r, _r_encoded):
+            poses = [half_way(a.double().numpy(), b.double().numpy()) for a, b in zip(s, r)]
+            rot = torch.tensor(np.array([p[:3, :3] for p in poses]))
+            return {"rotation": rot, "translation": torch.tensor(np.array([p[:3, 3] for p in poses])),
+                    "valid": torch.tensor([True] * len(poses))}
+
+    model = HalfWayModel()
 
     batch = {"src_points": torch.tensor(src)[None], "ref_points": torch.tensor(ref)[None],
              "src_hks": torch.zeros(1, 200, 4), "ref_hks": torch.zeros(1, 200, 4)}
-    first = model(batch["src_points"], None, batch["ref_points"], None)
+    first = model.register(batch["src_points"], None, batch["ref_points"], None)
     rotation, translation = iterate_passes(model, batch, first, 4)
     reg = register_passes(HalfWayRegistrar(), ref, src, src, 4)
     np.testing.assert_allclose(rotation[0].numpy(), reg.rotation, atol=1e-9)

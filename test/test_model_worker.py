@@ -127,7 +127,12 @@ def test_model_passes_run_alike_in_the_process_and_move_the_estimate(frames, reg
             for passes in (1, 2):
                 answers[name, passes] = executor.start(frames[2].points, pre, [0], first.handle, passes)().relative
                 first = executor.start(frames[0].points, pre, [0], None)()  # the child keeps only the last two
+            answers[name, "yaws"] = executor.hypotheses(frames[2].points, pre, 0, [0.0, 30.0], first.handle, 2)
     finally:
         child.close()
     np.testing.assert_allclose(answers["child", 2], answers["local", 2], atol=1e-5)
+    # recovery's hypotheses take the same passes: the unturned one is the two-pass answer
+    for (_, a), (_, b) in zip(answers["child", "yaws"], answers["local", "yaws"]):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+    np.testing.assert_allclose(answers["local", "yaws"][0][1], answers["local", 2], atol=1e-5)
     assert np.abs(answers["local", 2][:3, 3] - answers["local", 1][:3, 3]).max() > 1e-3

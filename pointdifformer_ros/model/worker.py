@@ -61,13 +61,16 @@ def model_step(registrar: Registrar, points: np.ndarray, preprocess: PreprocessC
 
 
 def yaw_hypotheses(registrar: Registrar, points: np.ndarray, preprocess: PreprocessConfig, seed: int,
-                   yaws_deg: Sequence[float], previous: list[object]) -> list[tuple[float, np.ndarray]]:
-    """Recovery: the model on the current scan turned by each yaw, as relative poses of the unturned scan."""
+                   yaws_deg: Sequence[float], previous: list[object],
+                   passes: int = 1) -> list[tuple[float, np.ndarray]]:
+    """Recovery: the model (``passes`` passes) on the current scan turned by each yaw, as relative poses
+    of the unturned scan."""
     sampled = preprocess_samplings(points, preprocess, [seed])[0]
     out = []
     for yaw in yaws_deg:
         turn = make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))
-        reg = registrar.register(previous[0], registrar.encode((sampled @ turn[:3, :3].T).astype(np.float32)))
+        turned = (sampled @ turn[:3, :3].T).astype(np.float32)
+        reg = register_passes(registrar, previous[0], registrar.encode(turned), turned, passes)
         if reg.valid and np.isfinite(reg.rotation).all() and np.isfinite(reg.translation).all():
             out.append((float(yaw), make_pose(reg.rotation, reg.translation) @ turn))
     return out
@@ -90,8 +93,8 @@ class LocalModel:
         return lambda: outcome
 
     def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
-                   previous: Any) -> list[tuple[float, np.ndarray]]:
-        return yaw_hypotheses(self.registrar, points, preprocess, seed, yaws_deg, previous)
+                   previous: Any, passes: int = 1) -> list[tuple[float, np.ndarray]]:
+        return yaw_hypotheses(self.registrar, points, preprocess, seed, yaws_deg, previous, passes)
 
     def close(self) -> None:
         pass
@@ -145,10 +148,10 @@ class ModelProcess:
         return result
 
     def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
-                   previous: Any) -> list[tuple[float, np.ndarray]]:
+                   previous: Any, passes: int = 1) -> list[tuple[float, np.ndarray]]:
         self._finish_pending()
         xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
-        self._send(("yaws", xyz, preprocess, seed, list(yaws_deg), previous))
+        self._send(("yaws", xyz, preprocess, seed, list(yaws_deg), previous, int(passes)))
         return self._receive()
 
     def close(self) -> None:
@@ -221,8 +224,9 @@ def _serve(conn: Any, path: str, device: str, precision: str, threads: int) -> N
                 encodings[handle] = encoded
                 conn.send(("ok", (relative, quality, timings)))
             else:
-                _, points, preprocess, seed, yaws, previous = message
-                conn.send(("ok", yaw_hypotheses(registrar, points, preprocess, seed, yaws, encodings[previous])))
+                _, points, preprocess, seed, yaws, previous, passes = message
+                conn.send(("ok", yaw_hypotheses(registrar, points, preprocess, seed, yaws, encodings[previous],
+                                                passes)))
         except ScanError as exc:
             conn.send(("scan", str(exc)))
         except UserError as exc:

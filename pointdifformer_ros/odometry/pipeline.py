@@ -320,7 +320,7 @@ class OdometryPipeline:
         t0 = time.perf_counter()
         cfg = self.config
         for yaw, guess in self._model.hypotheses(points, cfg.preprocess, cfg.seed, cfg.recovery_yaws_deg,
-                                                 self._previous):
+                                                 self._previous, cfg.model_passes):
             alignments.append(self.refiner.coarse(scan, guess, f"recovery:{yaw:g}"))
         self.stats.recoveries += 1
         self.stats.recovery_ms += (time.perf_counter() - t0) * 1e3

@@ -70,9 +70,10 @@ def iterate_passes(model: torch.nn.Module, batch: dict[str, torch.Tensor], first
     """(rotation [B,3,3], translation [B,3]) after ``passes`` passes, starting from the first pass's output;
     a pair whose further pass is invalid keeps its estimate (as registration.register_passes)."""
     rotation, translation = first["rotation"], first["translation"]
+    ref_encoded = model.encode(batch["ref_points"], batch["ref_hks"]) if passes > 1 else None
     for _ in range(passes - 1):
         moved = batch["src_points"] @ rotation.transpose(1, 2) + translation.unsqueeze(1)
-        out = model(moved, batch["src_hks"], batch["ref_points"], batch["ref_hks"])
+        out = model.register(moved, model.encode(moved, batch["src_hks"]), batch["ref_points"], ref_encoded)
         ok = out["valid"].view(-1, 1)
         rotation = torch.where(ok.unsqueeze(-1), out["rotation"] @ rotation, rotation)
         translation = torch.where(ok, (out["rotation"] @ translation.unsqueeze(-1)).squeeze(-1) + out["translation"],
