@@ -83,24 +83,28 @@ def test_dropped_frames_are_bridged_with_a_time_aware_prediction(urban):
     assert np.median(errors[:, 0]) < 0.05
 
 
-@pytest.mark.parametrize("yaw, rescuer", [(30.0, "model"), (45.0, "recovery"), (180.0, "recovery")])
-def test_the_model_rescues_a_knock_that_the_motion_prior_cannot(urban, model, yaw, rescuer):
+@pytest.mark.parametrize("yaw, rescuer, passes", [(30.0, "model|recovery", 1), (30.0, "model", 2),
+                                                   (45.0, "recovery", 1), (180.0, "recovery", 1)])
+def test_the_model_rescues_a_knock_that_the_motion_prior_cannot(urban, model, yaw, rescuer, passes):
     """Scan 8 seen from a frame turned by ``yaw``: beyond the constant-velocity basin (KISS-ICP's
-    step from the prediction still recovers 20 deg here), within the model's (30 deg) or the
-    yaw-hypothesis recovery's (45 deg, 180 deg: deskewed again in the frame found, else ~0.4 m off)."""
+    step from the prediction still recovers 20 deg here), within the model's with two passes (30 deg)
+    or the yaw-hypothesis recovery's (45 deg, 180 deg: deskewed again in the frame found, else ~0.4 m
+    off). With one pass at 30 deg the model lands at the edge of GICP's coarse basin: on an AVX-512 CPU
+    inside, on an AVX2 one ~15 deg off, where recovery steps in; either way the scan is kept."""
     frames = urban[:9]
     knocks = {8: make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))}
     alone, truths = _run(OdometryPipeline(None, PipelineConfig(initial_guess="velocity")), frames, knocks)
     assert alone[8].candidate == "fallback" and _errors(alone[8].relative, truths[8])[1] > yaw - 1
-    pipeline = OdometryPipeline(model, PipelineConfig())
+    pipeline = OdometryPipeline(model, PipelineConfig(model_passes=passes))
     try:
         both, _ = _run(pipeline, frames, knocks)
     finally:
         pipeline.close()
     translation, rotation = _errors(both[8].relative, truths[8])
     assert translation < 0.3 and rotation < 1.0
-    assert both[8].candidate == rescuer and both[8].model_relative is not None
-    assert pipeline.stats.recoveries == (1 if rescuer == "recovery" else 0) and pipeline.stats.map_restarts == 0
+    assert both[8].candidate in rescuer.split("|") and both[8].model_relative is not None
+    assert pipeline.stats.recoveries == (1 if both[8].candidate == "recovery" else 0)
+    assert pipeline.stats.map_restarts == 0
 
 
 def test_corridor_geometry_shows_in_the_covariance(corridor):
