@@ -87,6 +87,8 @@ data:
     - sim: {preset: urban, sensor: vlp16, trajectory: "kitti:07:950", frames: 25, seed: 9050}
   val_gaps: [1, 5, 10, 15]
   val_motion_ratio: 1.0
+  val_motion: {max_translation: 10.0, z: 0.5, yaw_deg: 45.0, roll_pitch_deg: 5.0, forward_prob: 0.8,
+               forward_cone_deg: 30.0}   # issue 12's range, whatever --set data.motion=... a run uses
 
 augment:                     # as config/train_release.yaml
   noise: {prob: 0.5, sigma: [0.0, 0.3]}

@@ -60,3 +60,14 @@ def test_bad_fields_are_named(raw, needle):
     with pytest.raises(UserError) as info:
         config_from_dict(raw, source="cfg.yaml")
     assert needle in str(info.value) and "\n" not in str(info.value)
+
+
+def test_validation_motions_stay_put_when_a_run_changes_the_training_motions(tmp_path):
+    """train_global.yaml pins data.val_motion: --set data.motion=... changes training, not the held-out pairs."""
+    path = Path(__file__).resolve().parents[1] / "config" / "train_global.yaml"
+    base = load_config(path)
+    small = load_config(path, ["data.motion={ratio: 2.0, max_translation: 4.0, yaw_deg: 20.0}"])
+    assert small.data.motion.max_translation == 4.0 and small.data.val_motion == base.data.val_motion
+    assert base.data.val_motion.max_translation == 10.0 and base.data.val_motion.yaw_deg == 45.0
+    with pytest.raises(UserError, match="data.val_motion"):
+        load_config(path, ["data.val_motion={yaw_deg: -1.0}"])

@@ -123,9 +123,11 @@ class DataConfig:
     # e.g. gaps up to 15 on a highway would otherwise reach 40 m.
     max_pair_translation: float | None = None
     # Validation pairs: these frame gaps (clean variant 0), plus val_motion_ratio synthetic-motion pairs
-    # per scan (clean samplings 0 and 1 of one scan, fixed motions drawn from data.motion).
+    # per scan (clean samplings 0 and 1 of one scan, fixed motions drawn from val_motion, else data.motion;
+    # give val_motion where a run changes data.motion, so its validation stays the same pairs).
     val_gaps: tuple[int, ...] = (1,)
     val_motion_ratio: float = 0.0
+    val_motion: MotionConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -412,14 +414,15 @@ def _validate(cfg: TrainConfig, source: str) -> None:
                         ("val_motion_ratio", d.val_motion_ratio)):
         if value < 0:
             raise _fail(f"{source}: data.{name}", "must be >= 0")
-    m = d.motion
-    if min(m.max_translation, m.z, m.yaw_deg, m.roll_pitch_deg) < 0 or not 0 <= m.forward_cone_deg <= 180:
-        raise _fail(f"{source}: data.motion", "ranges must be >= 0 and forward_cone_deg in [0, 180]")
+    for name, m in (("motion", d.motion), ("val_motion", d.val_motion)):
+        if m is not None and (min(m.max_translation, m.z, m.yaw_deg, m.roll_pitch_deg) < 0
+                              or not 0 <= m.forward_cone_deg <= 180):
+            raise _fail(f"{source}: data.{name}", "ranges must be >= 0 and forward_cone_deg in [0, 180]")
     _positive(d.max_pair_translation, f"{source}: data.max_pair_translation")
     if any(a < 0 for a in d.src_offset) or d.src_offset_yaw_deg < 0:
         raise _fail(f"{source}: data.src_offset", "offsets must be >= 0")
     for name, value in (("reverse_prob", d.reverse_prob), ("pair_yaw_prob", d.pair_yaw_prob),
-                        ("src_offset_prob", d.src_offset_prob), ("motion.forward_prob", m.forward_prob)):
+                        ("src_offset_prob", d.src_offset_prob), ("motion.forward_prob", d.motion.forward_prob)):
         if not 0.0 <= value <= 1.0:
             raise _fail(f"{source}: data.{name}", f"must be in [0, 1], got {value}")
     if not 0.0 <= d.pair_yaw_deg <= 180.0:
@@ -479,6 +482,7 @@ def config_from_dict(raw: Any, source: str = "config", base: Path | None = None)
             "val": lambda v, w: _sources(v, w, base),
             "single_scan": lambda v, w: _build(SingleScanConfig, v, w),
             "motion": lambda v, w: _build(MotionConfig, v, w),
+            "val_motion": lambda v, w: None if v is None else _build(MotionConfig, v, w),
             "cache_dir": lambda v, w: None if v is None else str((base / str(v)).resolve()),
         })
 

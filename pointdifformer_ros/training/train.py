@@ -345,7 +345,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
     pair_source = np.zeros(0, dtype=int)
     if val_seqs:
         vds = PairDataset(val_seqs, gaps=d.val_gaps, seed=cfg.seed, train=False, max_pairs=t.val_max_pairs,
-                          motion=dataclasses.replace(d.motion, ratio=d.val_motion_ratio),
+                          motion=dataclasses.replace(d.val_motion or d.motion, ratio=d.val_motion_ratio),
                           max_translation=d.max_pair_translation)
         pair_source = vds.source_of_items()
         vsampler = EpochSampler(len(vds), t.val_batch_size, shuffle=False, rank=info.rank,
