@@ -6,7 +6,7 @@ from typing import Protocol
 
 import numpy as np
 
-from pointdifformer_ros.geometry import make_pose
+from pointdifformer_ros.geometry import make_pose, transform_points
 
 
 @dataclass
@@ -51,7 +51,7 @@ def register_passes(registrar: Registrar, previous: object, current: object, poi
         if not reg.valid:
             break
         pose = make_pose(reg.rotation, reg.translation)
-        moved = (np.asarray(points, dtype=np.float64) @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
+        moved = transform_points(pose, np.asarray(points, dtype=np.float64)).astype(np.float32)
         step = registrar.register(previous, registrar.encode(moved))
         if not step.valid:
             break

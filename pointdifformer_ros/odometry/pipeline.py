@@ -60,7 +60,7 @@ class PipelineConfig:
     model_process: bool = True
     model_threads: int = 1  # torch threads of the model process
     # passes of the model per pair: each further one registers the current scan moved by the estimate so
-    # far (held-out simulated pairs within 1 m / 5 deg: 29 % with 1 pass, 48 % with 5); each costs a pass
+    # far (train_global.yaml's held-out pairs within 1 m / 5 deg: 29.6 % with 1 pass, 44.8 % with 5)
     model_passes: int = 1
 
     def __post_init__(self) -> None:
@@ -72,16 +72,21 @@ class PipelineConfig:
             raise UserError(f"initial_guess must be one of {', '.join(INITIAL_GUESSES)}, got {self.initial_guess!r}")
         if self.refinement == "none" and self.initial_guess == "velocity":
             raise UserError("initial_guess velocity needs refinement map (without it there is no estimate)")
-        if isinstance(self.model_threads, bool) or not isinstance(self.model_threads, int) or self.model_threads < 1:
-            raise UserError(f"model_threads must be an integer >= 1, got {self.model_threads!r}")
-        if isinstance(self.model_passes, bool) or not isinstance(self.model_passes, int) or not 1 <= self.model_passes <= MAX_PASSES:
-            raise UserError(f"model_passes must be an integer in [1, {MAX_PASSES}], got {self.model_passes!r}")
+        _check_count("model_threads", self.model_threads)
+        _check_count("model_passes", self.model_passes, MAX_PASSES)
         if not all(np.isfinite(self.recovery_yaws_deg)) or any(abs(y) > 180 for y in self.recovery_yaws_deg):
             raise UserError(f"recovery yaws must be finite degrees in [-180, 180], got {list(self.recovery_yaws_deg)}")
 
     @property
     def uses_model(self) -> bool:
         return self.refinement == "none" or self.initial_guess != "velocity"
+
+
+def _check_count(name: str, value: object, maximum: int | None = None) -> None:
+    """A one-line UserError unless value is an integer >= 1 (and <= maximum)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1 or (maximum is not None and value > maximum):
+        bounds = f"in [1, {maximum}]" if maximum is not None else ">= 1"
+        raise UserError(f"{name} must be an integer {bounds}, got {value!r}")
 
 
 @dataclass
