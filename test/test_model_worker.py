@@ -7,7 +7,8 @@ import torch
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.model.runtime import load_registrar
-from pointdifformer_ros.model.worker import LocalModel, ModelProcess
+from pointdifformer_ros.model.worker import LocalModel, ModelProcess, model_step
+from pointdifformer_ros.registration import Registration
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
@@ -113,6 +114,50 @@ def test_the_pipeline_runs_the_model_beside_the_refinement(frames, registrar, on
 def test_model_threads_must_be_a_positive_integer():
     with pytest.raises(UserError, match="model_threads"):
         PipelineConfig(model_threads=0)
+    with pytest.raises(UserError, match="model_register_threads"):
+        PipelineConfig(model_register_threads=1.5)
+
+
+class ThreadsSeen:
+    """A registrar that records torch's thread count at each call."""
+
+    num_points = None
+
+    def __init__(self):
+        self.seen = []
+
+    def encode(self, points):
+        self.seen.append(("encode", torch.get_num_threads()))
+        return points
+
+    def register(self, previous, current):
+        self.seen.append(("register", torch.get_num_threads()))
+        return Registration(np.eye(3), np.zeros(3), 1.0, True)
+
+
+def test_the_registration_runs_on_its_own_threads_and_the_encoding_on_the_others(frames, one_thread):
+    """The refinement waits for the registration (not for the encoding): it gets register_threads."""
+    seen = ThreadsSeen()
+    pre = load_registrar(precision="float32").preprocess
+    first, _, _, _ = model_step(seen, frames[0].points, pre, [0], None, register_threads=2)
+    model_step(seen, frames[1].points, pre, [0], first, passes=2, register_threads=2)
+    assert seen.seen == [("encode", 1), ("encode", 1), ("register", 2), ("encode", 2), ("register", 2)]
+    assert torch.get_num_threads() == 1  # restored
+
+
+def test_a_process_registering_on_two_threads_answers_as_this_process_does(frames, registrar, one_thread):
+    local, child = LocalModel(registrar), ModelProcess(str(registrar.path), "cpu", "float32", threads=1,
+                                                       register_threads=2)
+    pre, answers = registrar.preprocess, {}
+    try:
+        for name, executor in (("local", local), ("child", child)):
+            first = executor.start(frames[0].points, pre, [0], None)()
+            answers[name] = executor.start(frames[1].points, pre, [0], first.handle)().relative
+            answers[name, "yaws"] = executor.hypotheses(frames[1].points, pre, 0, [30.0], first.handle)[0][1]
+    finally:
+        child.close()
+    np.testing.assert_allclose(answers["child"], answers["local"], atol=1e-5)
+    np.testing.assert_allclose(answers["child", "yaws"], answers["local", "yaws"], atol=1e-5)
 
 
 

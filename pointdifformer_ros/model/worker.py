@@ -7,6 +7,7 @@ Encodings stay where they were made: the pipeline holds an opaque handle to its 
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -16,7 +17,7 @@ import weakref
 from multiprocessing.connection import Connection
 from pathlib import Path
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -38,11 +39,28 @@ class ModelOutcome:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
+@contextlib.contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """torch's intra-op threads set to ``threads`` inside the block (None: unchanged)."""
+    if threads is None:
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def model_step(registrar: Registrar, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
-               previous: list[object] | None,
-               passes: int = 1) -> tuple[list[object], np.ndarray | None, float, dict[str, float]]:
+               previous: list[object] | None, passes: int = 1,
+               register_threads: int | None = None) -> tuple[list[object], np.ndarray | None, float, dict[str, float]]:
     """Sample, encode and (with a previous scan's encodings) register, ``passes`` times
-    (:func:`register_passes`): (encodings, relative, quality, ms)."""
+    (:func:`register_passes`) on ``register_threads`` torch threads (None: as set): (encodings,
+    relative, quality, ms)."""
     t0 = time.perf_counter()
     sampled = preprocess_samplings(points, preprocess, seeds)
     t1 = time.perf_counter()
@@ -51,7 +69,8 @@ def model_step(registrar: Registrar, points: np.ndarray, preprocess: PreprocessC
     timings = {"preprocess": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3}
     if previous is None:
         return encoded, None, 0.0, timings
-    regs = [register_passes(registrar, p, c, s, passes) for p, c, s in zip(previous, encoded, sampled)]
+    with torch_threads(register_threads):
+        regs = [register_passes(registrar, p, c, s, passes) for p, c, s in zip(previous, encoded, sampled)]
     timings["register"] = (time.perf_counter() - t2) * 1e3
     good = [r for r in regs if r.valid and np.isfinite(r.rotation).all() and np.isfinite(r.translation).all()]
     if not good:
@@ -110,18 +129,22 @@ class ModelProcessError(RuntimeError):
 
 class ModelProcess:
     """The model step in a child process with its own copy of the artifact (``path``), so that it
-    runs on another core while the refinement runs here. ``start`` returns at once. Encodings stay
+    runs on another core while the refinement runs here: each scan's sampling and encoding on
+    ``threads`` torch threads beside the refinement's step; the registration against the previous scan
+    and recovery's hypotheses, which the refinement waits for, on ``register_threads`` (on a 2-core
+    CPU both cores then serve it). ``start`` returns at once. Encodings stay
     in the child; the handle is an integer, and only the handle passed as ``previous`` (and the new
     one) are kept there. The child is a fresh interpreter (``python -m``), not a fork or a
     multiprocessing spawn: neither ROS threads nor the caller's main module are carried into it."""
 
-    def __init__(self, path: str, device: str = "cpu", precision: str = "auto", threads: int = 1):
+    def __init__(self, path: str, device: str = "cpu", precision: str = "auto", threads: int = 1,
+                 register_threads: int = 1):
         ours, theirs = socket.socketpair()
         package_root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
         self._process = subprocess.Popen(
             [sys.executable, "-m", "pointdifformer_ros.model.worker", str(theirs.fileno()), str(path), device,
-             precision, str(int(threads))], pass_fds=[theirs.fileno()], env=env, stdin=subprocess.DEVNULL)
+             precision, str(int(threads)), str(int(register_threads))], pass_fds=[theirs.fileno()], env=env, stdin=subprocess.DEVNULL)
         theirs.close()
         self._conn = Connection(ours.detach())
         self._pending = False
@@ -194,7 +217,7 @@ def _stop(process: subprocess.Popen, conn: Connection) -> None:
         process.wait()
 
 
-def _serve(conn: Any, path: str, device: str, precision: str, threads: int) -> None:
+def _serve(conn: Any, path: str, device: str, precision: str, threads: int, register_threads: int) -> None:
     """The model process: load the artifact, then answer requests until "close" or a closed pipe."""
     import torch
 
@@ -219,14 +242,15 @@ def _serve(conn: Any, path: str, device: str, precision: str, threads: int) -> N
             if message[0] == "step":
                 _, handle, points, preprocess, seeds, previous, passes = message
                 encoded, relative, quality, timings = model_step(registrar, points, preprocess, seeds,
-                                                                 encodings.get(previous), passes)
+                                                                 encodings.get(previous), passes, register_threads)
                 encodings = {k: v for k, v in encodings.items() if k == previous}
                 encodings[handle] = encoded
                 conn.send(("ok", (relative, quality, timings)))
             else:
                 _, points, preprocess, seed, yaws, previous, passes = message
-                conn.send(("ok", yaw_hypotheses(registrar, points, preprocess, seed, yaws, encodings[previous],
-                                                passes)))
+                with torch_threads(register_threads):
+                    found = yaw_hypotheses(registrar, points, preprocess, seed, yaws, encodings[previous], passes)
+                conn.send(("ok", found))
         except ScanError as exc:
             conn.send(("scan", str(exc)))
         except UserError as exc:
@@ -239,5 +263,5 @@ if __name__ == "__main__":
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent closes this one
-    _fd, _path, _device, _precision, _threads = sys.argv[1:6]
-    _serve(Connection(int(_fd)), _path, _device, _precision, int(_threads))
+    _fd, _path, _device, _precision, _threads, _register_threads = sys.argv[1:7]
+    _serve(Connection(int(_fd)), _path, _device, _precision, int(_threads), int(_register_threads))

@@ -58,7 +58,10 @@ class PipelineConfig:
     # the model in its own process, on another core beside the refinement (refinement map, a model file);
     # false: one after the other in this process
     model_process: bool = True
-    model_threads: int = 1  # torch threads of the model process
+    model_threads: int = 1  # torch threads of the model process for sampling and encoding (beside the refinement)
+    # torch threads of the model process for the registration and recovery, which the refinement waits
+    # for: on a 2-core AVX2 CPU 2 threads cut it from 48 to 32 ms (pointdifformer bench --threads 1 / 2)
+    model_register_threads: int = 2
     # passes of the model per pair: each further one registers the current scan moved by the estimate so
     # far (train_global.yaml's held-out pairs within 1 m / 5 deg: 29.6 % with 1 pass, 44.8 % with 5)
     model_passes: int = 1
@@ -73,6 +76,7 @@ class PipelineConfig:
         if self.refinement == "none" and self.initial_guess == "velocity":
             raise UserError("initial_guess velocity needs refinement map (without it there is no estimate)")
         _check_count("model_threads", self.model_threads)
+        _check_count("model_register_threads", self.model_register_threads)
         _check_count("model_passes", self.model_passes, MAX_PASSES)
         if not all(np.isfinite(self.recovery_yaws_deg)) or any(abs(y) > 180 for y in self.recovery_yaws_deg):
             raise UserError(f"recovery yaws must be finite degrees in [-180, 180], got {list(self.recovery_yaws_deg)}")
@@ -147,7 +151,8 @@ class OdometryPipeline:
         from pointdifformer_ros.model.runtime import ModelRegistrar
 
         if self.config.model_process and self.refiner is not None and isinstance(registrar, ModelRegistrar):
-            return ModelProcess(str(registrar.path), registrar.device, registrar.precision, self.config.model_threads)
+            return ModelProcess(str(registrar.path), registrar.device, registrar.precision, self.config.model_threads,
+                                self.config.model_register_threads)
         return LocalModel(registrar)
 
     def close(self) -> None:

@@ -72,7 +72,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               choices=INITIAL_GUESSES),
     ParamSpec("model_process", _PIPE.model_process, "run the model in its own process beside the refinement "
               "(another core; with refinement map); false: one after the other in the node's process"),
-    ParamSpec("model_threads", _PIPE.model_threads, "torch threads of the model process", int_range=(1, 256)),
+    ParamSpec("model_threads", _PIPE.model_threads, "torch threads of the model process for sampling and "
+              "encoding, beside the refinement", int_range=(1, 256)),
+    ParamSpec("model_register_threads", _PIPE.model_register_threads, "torch threads of the model process for "
+              "the registration and recovery, which the refinement waits for", int_range=(1, 256)),
     ParamSpec("model_passes", _PIPE.model_passes, "model passes per pair, each registering the scan moved by "
               "the estimate so far (cost x passes)", int_range=(1, MAX_PASSES)),
     ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
@@ -129,7 +132,7 @@ class _Settings:
                               max_time_gap=self.max_time_gap, reset_on_backwards=self.reset_on_backwards,
                               refinement=self.refinement, initial_guess=self.initial_guess,
                               model_process=self.model_process, model_threads=self.model_threads,
-                              model_passes=self.model_passes)
+                              model_register_threads=self.model_register_threads, model_passes=self.model_passes)
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> Any:
