@@ -1,6 +1,8 @@
 """The model step in its own process: the same answers as in this process, errors that arrive as they would."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -135,30 +137,41 @@ class ThreadsSeen:
         return Registration(np.eye(3), np.zeros(3), 1.0, True)
 
 
-def test_the_registration_runs_on_its_own_threads_and_the_encoding_on_the_others(frames, one_thread):
-    """The refinement waits for the registration (not for the encoding): it gets register_threads."""
+def test_the_registration_runs_on_the_threads_given_once_the_scan_is_encoded(frames, one_thread):
     seen = ThreadsSeen()
     pre = load_registrar(precision="float32").preprocess
-    first, _, _, _ = model_step(seen, frames[0].points, pre, [0], None, register_threads=2)
-    model_step(seen, frames[1].points, pre, [0], first, passes=2, register_threads=2)
+    first = model_step(seen, frames[0].points, pre, [0], None, register_threads=lambda: 2)[0]
+    *_, threads = model_step(seen, frames[1].points, pre, [0], first, passes=2, register_threads=lambda: 2)
     assert seen.seen == [("encode", 1), ("encode", 1), ("register", 2), ("encode", 2), ("register", 2)]
-    assert torch.get_num_threads() == 1  # restored
+    assert threads == 2 and torch.get_num_threads() == 1  # restored
+    seen.seen.clear()
+    model_step(seen, frames[1].points, pre, [0], first, register_threads=lambda: None)
+    assert seen.seen == [("encode", 1), ("register", 1)]
 
 
-def test_a_process_registering_on_two_threads_answers_as_this_process_does(frames, registrar, one_thread):
+def test_the_process_registers_on_more_threads_only_while_this_process_waits(frames, registrar, one_thread):
+    """Waiting at once: the registration gets register_threads (the refinement has left its cores).
+    Busy for a second first (the refinement still running): it stays on threads, and answers alike."""
     local, child = LocalModel(registrar), ModelProcess(str(registrar.path), "cpu", "float32", threads=1,
                                                        register_threads=2)
-    pre, answers = registrar.preprocess, {}
+    pre = registrar.preprocess
     try:
-        for name, executor in (("local", local), ("child", child)):
-            first = executor.start(frames[0].points, pre, [0], None)()
-            answers[name] = executor.start(frames[1].points, pre, [0], first.handle)().relative
-            answers[name, "yaws"] = executor.hypotheses(frames[1].points, pre, 0, [30.0], first.handle)[0][1]
+        first = child.start(frames[0].points, pre, [0], None)()
+        waited = child.start(frames[1].points, pre, [0], first.handle)()
+        first = child.start(frames[0].points, pre, [0], None)()
+        pending = child.start(frames[1].points, pre, [0], first.handle)
+        time.sleep(1.0)
+        busy = pending()
+        yaws = child.hypotheses(frames[1].points, pre, 0, [30.0], first.handle)[0][1]
     finally:
         child.close()
-    np.testing.assert_allclose(answers["child"], answers["local"], atol=1e-5)
-    np.testing.assert_allclose(answers["child", "yaws"], answers["local", "yaws"], atol=1e-5)
-
+    assert (waited.register_threads, busy.register_threads) == (2, 1)
+    here_first = local.start(frames[0].points, pre, [0], None)()
+    here = local.start(frames[1].points, pre, [0], here_first.handle)().relative
+    np.testing.assert_allclose(waited.relative, here, atol=1e-5)
+    np.testing.assert_allclose(busy.relative, here, atol=1e-5)
+    np.testing.assert_allclose(yaws, local.hypotheses(frames[1].points, pre, 0, [30.0], here_first.handle)[0][1],
+                               atol=1e-5)
 
 
 def test_model_passes_run_alike_in_the_process_and_move_the_estimate(frames, registrar, one_thread):
