@@ -37,7 +37,7 @@ class ModelOutcome:
     relative: np.ndarray | None
     quality: float
     timings_ms: dict[str, float] = field(default_factory=dict)
-    register_threads: int | None = None  # torch threads the registration ran on (None: as the caller had set)
+    register_threads: int | None = None  # torch threads the registration ran on (None: as set, or none ran)
 
 
 @contextlib.contextmanager
@@ -270,10 +270,10 @@ def _serve(conn: Any, waiting: Connection, path: str, device: str, precision: st
                 _, handle, points, preprocess, seeds, previous, passes = message
                 encoded, relative, quality, timings, used = model_step(
                     registrar, points, preprocess, seeds, encodings.get(previous), passes,
-                    lambda: register_threads if handle in _waited_for(waiting) else None)
+                    lambda: register_threads if handle in _waited_for(waiting) else threads)
                 encodings = {k: v for k, v in encodings.items() if k == previous}
                 encodings[handle] = encoded
-                conn.send(("ok", (relative, quality, timings, used or threads)))
+                conn.send(("ok", (relative, quality, timings, used)))
             else:
                 _, points, preprocess, seed, yaws, previous, passes = message
                 with torch_threads(register_threads):
