@@ -11,14 +11,13 @@ from pointdifformer_ros.training.config import config_from_dict, load_config
 RELEASE = Path(__file__).resolve().parents[1] / "config" / "train_release.yaml"
 
 
-def test_release_config_is_valid_and_its_validation_is_held_out(trajectories_root, monkeypatch):
-    from pointdifformer_ros.simulator.trajectory import DATA_ENV, file_trajectory, parse_trajectory_spec
+CONFIGS = RELEASE.parent
 
-    monkeypatch.setenv(DATA_ENV, str(trajectories_root.parent))
-    cfg = load_config(RELEASE)
-    assert len(cfg.data.train) >= 50 and {s.sim["preset"] for s in cfg.data.train} == {"urban", "highway", "corridor"}
-    assert all(s.sim["sensor"] == "hdl64" for s in cfg.data.train)
-    assert cfg.augment.noise.prob > 0 and cfg.augment.noise.sigma[1] >= 0.25
+
+def _assert_held_out(cfg) -> None:
+    """Every segment fits its trajectory; no trajectory or seed is both trained and validated on."""
+    from pointdifformer_ros.simulator.trajectory import file_trajectory, parse_trajectory_spec
+
     for s in cfg.data.train + cfg.data.val:
         if s.kind == "sim" and s.sim["trajectory"] != "random":
             kind, name, start = parse_trajectory_spec(s.sim["trajectory"])
@@ -28,6 +27,33 @@ def test_release_config_is_valid_and_its_validation_is_held_out(trajectories_roo
     assert not trajectories(cfg.data.train) & trajectories(cfg.data.val)
     seeds = [s.sim["seed"] for s in cfg.data.train + cfg.data.val if s.kind == "sim"]
     assert len(seeds) == len(set(seeds))
+
+
+def test_release_config_is_valid_and_its_validation_is_held_out(trajectories_root, monkeypatch):
+    from pointdifformer_ros.simulator.trajectory import DATA_ENV
+
+    monkeypatch.setenv(DATA_ENV, str(trajectories_root.parent))
+    cfg = load_config(RELEASE)
+    assert len(cfg.data.train) >= 50 and {s.sim["preset"] for s in cfg.data.train} == {"urban", "highway", "corridor"}
+    assert all(s.sim["sensor"] == "hdl64" for s in cfg.data.train)
+    assert cfg.augment.noise.prob > 0 and cfg.augment.noise.sigma[1] >= 0.25
+    _assert_held_out(cfg)
+
+
+def test_global_configs_are_held_out_and_share_one_validation(trajectories_root, monkeypatch):
+    """The HDL-64E-weighted variant validates on train_global.yaml's pairs, so their shares compare."""
+    from pointdifformer_ros.simulator.trajectory import DATA_ENV
+
+    monkeypatch.setenv(DATA_ENV, str(trajectories_root.parent))
+    base = load_config(CONFIGS / "train_global.yaml")
+    weighted = load_config(CONFIGS / "train_global_hdl64.yaml")
+    for cfg in (base, weighted):
+        _assert_held_out(cfg)
+    assert weighted.data.val == base.data.val and weighted.data.val_gaps == base.data.val_gaps
+    assert weighted.data.val_motion == base.data.val_motion and weighted.preprocess == base.preprocess
+    count = lambda cfg, sensor: sum(s.sim["sensor"] == sensor for s in cfg.data.train)  # noqa: E731
+    assert count(weighted, "hdl64") == 2 * count(base, "hdl64") and len(weighted.data.train) == 40
+    assert {s.name for s in base.data.train} < {s.name for s in weighted.data.train}
 
 
 def test_config_round_trips_and_expands_segments(tmp_path):
