@@ -8,10 +8,16 @@ import pytest
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.training.config import config_from_dict, load_config
 
-RELEASE = Path(__file__).resolve().parents[1] / "config" / "train_release.yaml"
+CONFIGS = Path(__file__).resolve().parents[1] / "config"
+RELEASE = CONFIGS / "train_release.yaml"
 
 
-CONFIGS = RELEASE.parent
+@pytest.fixture
+def trajectory_data(trajectories_root, monkeypatch):
+    """The simulator reads the real trajectories from ../shared (the fixture skips without it)."""
+    from pointdifformer_ros.simulator.trajectory import DATA_ENV
+
+    monkeypatch.setenv(DATA_ENV, str(trajectories_root.parent))
 
 
 def _assert_held_out(cfg) -> None:
@@ -29,10 +35,7 @@ def _assert_held_out(cfg) -> None:
     assert len(seeds) == len(set(seeds))
 
 
-def test_release_config_is_valid_and_its_validation_is_held_out(trajectories_root, monkeypatch):
-    from pointdifformer_ros.simulator.trajectory import DATA_ENV
-
-    monkeypatch.setenv(DATA_ENV, str(trajectories_root.parent))
+def test_release_config_is_valid_and_its_validation_is_held_out(trajectory_data):
     cfg = load_config(RELEASE)
     assert len(cfg.data.train) >= 50 and {s.sim["preset"] for s in cfg.data.train} == {"urban", "highway", "corridor"}
     assert all(s.sim["sensor"] == "hdl64" for s in cfg.data.train)
@@ -40,11 +43,8 @@ def test_release_config_is_valid_and_its_validation_is_held_out(trajectories_roo
     _assert_held_out(cfg)
 
 
-def test_global_configs_are_held_out_and_share_one_validation(trajectories_root, monkeypatch):
+def test_global_configs_are_held_out_and_share_one_validation(trajectory_data):
     """The HDL-64E-weighted variant validates on train_global.yaml's pairs, so their shares compare."""
-    from pointdifformer_ros.simulator.trajectory import DATA_ENV
-
-    monkeypatch.setenv(DATA_ENV, str(trajectories_root.parent))
     base = load_config(CONFIGS / "train_global.yaml")
     weighted = load_config(CONFIGS / "train_global_hdl64.yaml")
     for cfg in (base, weighted):
