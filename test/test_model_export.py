@@ -22,6 +22,7 @@ from pointdifformer_ros.model.export import export_model, with_precision
 from pointdifformer_ros.model.hks import heat_kernel_signature
 from pointdifformer_ros.model.loss import PointDifformerLoss
 from pointdifformer_ros.model.pointdifformer import PointDifformer
+from pointdifformer_ros.model.worker import ModelProcess
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 from pointdifformer_ros.preprocess import PreprocessConfig, preprocess
 
@@ -139,9 +140,11 @@ def test_artifact_loads_without_model_classes(exported):
 
 def test_registrar_in_the_pipeline(exported):
     _, path = exported
-    registrar = runtime.load_registrar(path)
+    registrar = runtime.load_registrar(path, load=False)
+    assert not registrar.loaded and registrar.num_points == N  # the metadata alone
     pipe = OdometryPipeline(registrar, PipelineConfig(preprocess=PreprocessConfig(num_points=N, min_points=50,
                                                                                    voxel_size=0.0), refinement="none"))
+    assert registrar.loaded  # at startup, not on the first scan
     base = _scan(3, 400)
     results = [pipe.process(0.1 * i, base + np.array([0.3 * i, 0, 0], dtype=np.float32)) for i in range(3)]
     assert results[0].first and not results[1].first
@@ -199,6 +202,11 @@ def test_corrupt_and_unsafe_files_are_refused(exported, tmp_path, monkeypatch):
     _rewrite(path, mismatch, meta_edit("num_points", 256))
     with pytest.raises(UserError, match="mismatch.pt2: encode program takes"):
         runtime.load_registrar(mismatch)
+    lazy = runtime.load_registrar(mismatch, load=False)  # its metadata alone is well formed
+    with pytest.raises(UserError, match="mismatch.pt2: encode program takes"):
+        lazy.load()
+    with pytest.raises(UserError, match="mismatch.pt2: encode program takes"):  # from the model process, one line
+        ModelProcess(str(mismatch)).close()
     wrong = tmp_path / "wrong.pt2"
     _rewrite(path, wrong, meta_edit("format", "something-else"))
     with pytest.raises(UserError, match="format 'something-else'"):

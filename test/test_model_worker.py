@@ -102,8 +102,10 @@ def test_a_missing_model_file_is_a_one_line_error(tmp_path):
 def test_the_pipeline_runs_the_model_beside_the_refinement(frames, registrar, one_thread):
     poses = {}
     for in_child in (True, False):
-        pipeline = OdometryPipeline(registrar, PipelineConfig(model_process=in_child, preprocess=registrar.preprocess))
+        lazy = load_registrar(precision="float32", load=False)
+        pipeline = OdometryPipeline(lazy, PipelineConfig(model_process=in_child, preprocess=registrar.preprocess))
         assert isinstance(pipeline._model, ModelProcess if in_child else LocalModel)
+        assert lazy.loaded is not in_child  # loaded where it runs, once, at startup
         try:
             steps = [pipeline.process(f.stamp, f.points, f.time) for f in frames]
         finally:
@@ -139,7 +141,7 @@ class ThreadsSeen:
 
 def test_the_registration_runs_on_the_threads_given_once_the_scan_is_encoded(frames, one_thread):
     seen = ThreadsSeen()
-    pre = load_registrar(precision="float32").preprocess
+    pre = load_registrar(precision="float32", load=False).preprocess
     first = model_step(seen, frames[0].points, pre, [0], None, register_threads=lambda: 2)[0]
     *_, threads = model_step(seen, frames[1].points, pre, [0], first, passes=2, register_threads=lambda: 2)
     assert seen.seen == [("encode", 1), ("encode", 1), ("register", 2), ("encode", 2), ("register", 2)]

@@ -87,7 +87,7 @@ def offline(sim_bag, model_path, model_points):
     import torch
 
     settings = NodeSettings.from_values(_settings_values(model_path, model_points))
-    pipeline = OdometryPipeline(load_registrar(str(model_path), device="cpu"), settings.pipeline)
+    pipeline = OdometryPipeline(load_registrar(str(model_path), device="cpu", load=False), settings.pipeline)
     stamps, poses, seconds = [], [], []
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the node subprocess (OMP_NUM_THREADS=1): same reductions, same bits

@@ -33,7 +33,7 @@ def corridor():
 
 @pytest.fixture(scope="module")
 def model():
-    return load_registrar()
+    return load_registrar(load=False)  # loaded where the pipeline runs it
 
 
 def _run(pipeline, frames, knocks=None):

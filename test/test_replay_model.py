@@ -56,7 +56,7 @@ def test_model_row_files_and_model_info(model_path, kitti_root, tmp_path):
     assert (out / "pointdifformer-model_trajectory_kitti.txt").is_file()
     m = doc["methods"]["pointdifformer"]
     assert set(metrics.METRIC_KEYS) <= set(m) and m["frames"] + m["skipped"] == 6
-    reg = load_registrar(model_path)
+    reg = load_registrar(model_path, load=False)
     assert doc["model"]["path"] == str(reg.path) and doc["model"]["device"] == "cpu"
     assert doc["model"]["preprocess"]["num_points"] == reg.num_points
     assert doc["model"]["metadata"]["num_points"] == reg.num_points
@@ -68,7 +68,7 @@ def test_replay_runs_exactly_the_shared_pipeline(model_path, kitti_root, tmp_pat
     out = tmp_path / "out"
     assert run_replay([kitti_root, "--model", model_path, "--seed", 0, "--out", out]) == 0
     written = np.loadtxt(out / "trajectory_kitti.txt").reshape(-1, 3, 4)
-    reg = load_registrar(model_path)
+    reg = load_registrar(model_path, load=False)
     # spelled out, not replay's helpers: the default preprocessing at the model's N (these models'
     # metadata names no other), sampling seed 0, one sampling, and no chain resets offline
     assert "preprocess" not in reg.metadata and "preprocess" not in (reg.metadata.get("training") or {})

@@ -205,7 +205,7 @@ def _load_model(args: argparse.Namespace
     """The model and the preprocessing it owns (its artifact's metadata), and metrics.json's ``model``."""
     from pointdifformer_ros.model.runtime import load_registrar
 
-    registrar = load_registrar(args.model, args.device)
+    registrar = load_registrar(args.model, args.device, load=False)  # the pipeline loads it where it runs
     info: dict[str, object] = {"path": str(registrar.path), "device": registrar.device,
                                "preprocess": dataclasses.asdict(registrar.preprocess),
                                "metadata": registrar.metadata}

@@ -197,26 +197,33 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return meta
 
 
-def load_artifact(path: str | Path, device: str = "cpu", precision: str = "auto") -> ModelArtifact:
-    """Validate, then load the programs of ``precision`` as callables on ``device`` ("cpu" or "cuda").
-
-    precision "auto": bfloat16 when the file has it, the device is the CPU and the CPU has bf16 units.
-    """
-    from torch.export.pt2_archive._package import load_pt2
-
-    path = Path(path)
-    meta = read_metadata(path)
+def choose_precision(meta: dict[str, Any], path: Path, device: str, precision: str) -> str:
+    """The precision to run (see :func:`load_artifact`); UserError when the file lacks it."""
     available = meta.get("precisions", ["float32"])
     if precision == "auto":
         precision = "bfloat16" if "bfloat16" in available and device == "cpu" and cpu_has_bf16() else "float32"
     if precision not in available:
         raise UserError(f"model file {path}: has no {precision} programs (has {', '.join(available)})")
+    return precision
+
+
+def load_artifact(path: str | Path, device: str = "cpu", precision: str = "auto") -> ModelArtifact:
+    """Validate, then load the programs of ``precision`` as callables on ``device`` ("cpu" or "cuda").
+
+    precision "auto": bfloat16 when the file has it, the device is the CPU and the CPU has bf16 units.
+    Only that precision's two programs are deserialised (torch's JSON decoding is most of a load).
+    """
+    from torch.export.pt2_archive._package import load_pt2
+
+    path = Path(path)
+    meta = read_metadata(path)
+    precision = choose_precision(meta, path, device, precision)
+    encode_name, register_name = program_names(precision)
     try:
-        contents = load_pt2(os.fspath(path))
+        contents = load_pt2(_with_programs(path, {encode_name, register_name}))
     except Exception as exc:
         raise UserError(f"model file {path}: cannot be loaded ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
     programs = contents.exported_programs
-    encode_name, register_name = program_names(precision)
     if encode_name not in programs or register_name not in programs:
         raise UserError(f"model file {path}: programs {sorted(programs)} lack {encode_name}/{register_name}")
     _check_signature(path, programs[encode_name], meta)
@@ -229,6 +236,24 @@ def load_artifact(path: str | Path, device: str = "cpu", precision: str = "auto"
             ep = move_to_device_pass(ep, device)
         modules.append(ep.module())
     return ModelArtifact(modules[0], modules[1], meta, path, precision)
+
+
+def _with_programs(path: Path, keep: set[str]) -> io.BytesIO:
+    """The archive in memory without the records of programs other than ``keep`` (the weight
+    payloads are shared, so they all stay)."""
+    def other_program(name: str) -> bool:
+        rel = _strip_root(name)
+        return any(rel in (f"models/{p}.json", f"data/weights/{p}_weights_config.json",
+                           f"data/constants/{p}_constants_config.json", f"data/sample_inputs/{p}.pt")
+                   for p in {n for p in PRECISIONS for n in program_names(p)} - keep)
+
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(buffer, "w", zipfile.ZIP_STORED) as dst:
+        for info in src.infolist():
+            if not other_program(info.filename):
+                dst.writestr(info, src.read(info))
+    buffer.seek(0)
+    return buffer
 
 
 def _strip_root(name: str) -> str:

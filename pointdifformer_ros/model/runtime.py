@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.model.artifact import load_artifact
+from pointdifformer_ros.model.artifact import choose_precision, load_artifact, read_metadata
 from pointdifformer_ros.model.config import HKSConfig
 from pointdifformer_ros.model.hks import heat_kernel_signature
 from pointdifformer_ros.preprocess import PreprocessConfig
@@ -57,23 +57,35 @@ class EncodedScan:
 
 
 class ModelRegistrar:
-    """pipeline.Registrar backed by an exported PointDifformer artifact."""
+    """pipeline.Registrar backed by an exported PointDifformer artifact. The metadata is read and
+    checked at once; the programs load on first use or :meth:`load` (a process that hands the
+    model to a model process never needs them)."""
 
-    def __init__(self, path: str | Path, device: str = "cpu", precision: str = "auto"):
+    def __init__(self, path: str | Path, device: str = "cpu", precision: str = "auto", load: bool = True):
         self.device = resolve_device(device)
-        artifact = load_artifact(path, self.device, precision)
-        self.path = artifact.path
-        self.precision = artifact.precision
-        self.metadata: dict[str, Any] = artifact.metadata
+        self.path = Path(path)
+        self.metadata: dict[str, Any] = read_metadata(self.path)
+        self.precision = choose_precision(self.metadata, self.path, self.device, precision)
         self.num_points: int = int(self.metadata["num_points"])
         self.preprocess: PreprocessConfig = preprocess_from_metadata(self.metadata)
         try:
             self.hks_config = HKSConfig(**self.metadata["config"]["hks"])
         except (TypeError, ValueError) as exc:
             raise UserError(f"model file {self.path}: metadata 'config.hks' is not valid ({exc})") from None
-        self._encode = artifact.encode
-        self._register = artifact.register
+        self._programs: tuple[Any, Any] | None = None
         self.last_timings_ms: dict[str, float] = {}
+        if load:
+            self.load()
+
+    def load(self) -> None:
+        """Load the encode and register programs (once; UserError when they cannot be)."""
+        if self._programs is None:
+            artifact = load_artifact(self.path, self.device, self.precision)
+            self._programs = (artifact.encode, artifact.register)
+
+    @property
+    def loaded(self) -> bool:
+        return self._programs is not None
 
     def encode(self, points: np.ndarray) -> EncodedScan:
         """HKS + encode program for one preprocessed scan (num_points, 3) float32."""
@@ -89,7 +101,7 @@ class ModelRegistrar:
         t1 = time.perf_counter()
         pts = torch.from_numpy(points).unsqueeze(0).to(self.device)
         with torch.inference_mode():
-            feats = tuple(self._encode(pts, torch.from_numpy(hks).unsqueeze(0).to(self.device)))
+            feats = tuple(self._program(0)(pts, torch.from_numpy(hks).unsqueeze(0).to(self.device)))
         self._sync()
         t2 = time.perf_counter()
         timings = {"hks": (t1 - t0) * 1e3, "network": (t2 - t1) * 1e3}
@@ -100,8 +112,8 @@ class ModelRegistrar:
         """Pose of the current scan in the previous scan's frame (p_prev = R p_cur + t)."""
         t0 = time.perf_counter()
         with torch.inference_mode():
-            rot, trans, quality, valid = self._register(current.points, *current.features,
-                                                        previous.points, *previous.features)
+            rot, trans, quality, valid = self._program(1)(current.points, *current.features,
+                                                          previous.points, *previous.features)
         rot = rot[0].double().cpu().numpy()
         trans = trans[0].double().cpu().numpy()
         q = float(quality[0])
@@ -111,16 +123,23 @@ class ModelRegistrar:
             return Registration(np.eye(3), np.zeros(3), 0.0, False)
         return Registration(rot, trans, float(np.clip(q, 0.0, 1.0)), True)
 
+    def _program(self, index: int) -> Any:
+        self.load()
+        assert self._programs is not None
+        return self._programs[index]
+
     def _sync(self) -> None:
         if self.device == "cuda":
             torch.cuda.synchronize()
 
 
-def load_registrar(path: str | Path | None = None, device: str = "cpu", precision: str = "auto") -> ModelRegistrar:
+def load_registrar(path: str | Path | None = None, device: str = "cpu", precision: str = "auto",
+                   load: bool = True) -> ModelRegistrar:
     """A Registrar for the artifact at ``path`` (None: the shipped model).
 
     device: "cpu", "cuda" or "auto". precision: "auto" (bfloat16 attention on CPUs with bf16 units when
-    the file has it, else float32), "float32" (exact) or "bfloat16".
+    the file has it, else float32), "float32" (exact) or "bfloat16". load False: the programs load
+    on first use (the pipeline loads them unless its model runs in a model process).
     """
     if precision not in ("auto", "float32", "bfloat16"):
         raise UserError(f"precision {precision!r}: expected auto, float32 or bfloat16")
@@ -128,4 +147,4 @@ def load_registrar(path: str | Path | None = None, device: str = "cpu", precisio
         path = shipped_model_path()
         if not path.is_file():
             raise UserError(f"no model at {path}; train one with `pointdifformer train` or pass --model")
-    return ModelRegistrar(path, device, precision)
+    return ModelRegistrar(path, device, precision, load)

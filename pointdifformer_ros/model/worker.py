@@ -256,6 +256,9 @@ def _serve(conn: Any, waiting: Connection, path: str, device: str, precision: st
     except UserError as exc:
         conn.send(("user", str(exc)))
         return
+    except Exception as exc:  # a broken install or file: one line for the caller, not a hang
+        conn.send(("user", f"cannot load model {path}: {type(exc).__name__}: {exc}"))
+        return
     conn.send(("ok", None))
     encodings: dict[int, list[object]] = {}
     while True:

@@ -154,6 +154,8 @@ class OdometryPipeline:
         if self.config.model_process and self.refiner is not None and isinstance(registrar, ModelRegistrar):
             return ModelProcess(str(registrar.path), registrar.device, registrar.precision, self.config.model_threads,
                                 self.config.model_register_threads)
+        if isinstance(registrar, ModelRegistrar):
+            registrar.load()  # here, at startup: a file that cannot be loaded fails now, not on the first scan
         return LocalModel(registrar)
 
     def close(self) -> None:

@@ -91,10 +91,7 @@ class OdometryNode(Node):
         if expected is not None and int(expected) != s.preprocess.num_points:
             raise UserError(f"parameter num_points is {s.preprocess.num_points} but the model expects {expected} "
                             f"points per scan: set num_points to {expected}")
-        try:
-            self.pipeline = OdometryPipeline(registrar, pipeline_config)
-        except UserError as exc:
-            raise UserError(f"parameter refinement: {exc}") from None
+        self.pipeline = OdometryPipeline(registrar, pipeline_config)  # loads the model, here or in its process
         self._tf2 = _import_tf2()
         self._tf_broadcaster = None
         self._tf_buffer = None
@@ -144,7 +141,7 @@ class OdometryNode(Node):
         except UserError as exc:
             raise UserError(f"parameter device: {exc}") from None
         try:
-            registrar = load_registrar(s.model_path or None, device=self.device)
+            registrar = load_registrar(s.model_path or None, device=self.device, load=False)  # loaded where it runs
         except UserError:
             raise
         except Exception as exc:  # a broken install or file: still one line, not a traceback
