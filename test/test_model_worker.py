@@ -9,7 +9,7 @@ import torch
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.model.runtime import load_registrar
-from pointdifformer_ros.model.worker import LocalModel, ModelProcess, model_step
+from pointdifformer_ros.model.worker import LocalModel, ModelProcess, model_step, torch_threads
 from pointdifformer_ros.registration import Registration
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
@@ -142,20 +142,20 @@ class ThreadsSeen:
 def test_the_registration_runs_on_the_threads_given_once_the_scan_is_encoded(frames, one_thread):
     seen = ThreadsSeen()
     pre = load_registrar(precision="float32", load=False).preprocess
-    first = model_step(seen, frames[0].points, pre, [0], None, register_threads=lambda: 2)[0]
-    *_, threads = model_step(seen, frames[1].points, pre, [0], first, passes=2, register_threads=lambda: 2)
+    first = model_step(seen, frames[0].points, pre, [0], None, register_threads=2)[0]
+    model_step(seen, frames[1].points, pre, [0], first, passes=2, register_threads=2)
     assert seen.seen == [("encode", 1), ("encode", 1), ("register", 2), ("encode", 2), ("register", 2)]
-    assert threads == 2 and torch.get_num_threads() == 1  # restored
+    assert torch.get_num_threads() == 1  # restored
     seen.seen.clear()
-    model_step(seen, frames[1].points, pre, [0], first, register_threads=lambda: None)
+    model_step(seen, frames[1].points, pre, [0], first, register_threads=None)
     assert seen.seen == [("encode", 1), ("register", 1)]
 
 
-def test_the_process_registers_on_more_threads_only_while_this_process_waits(frames, registrar, one_thread):
-    """Waiting at once: the registration gets register_threads (the refinement has left its cores).
-    Busy for a second first (the refinement still running): it stays on threads, and answers alike."""
-    local, child = LocalModel(registrar), ModelProcess(str(registrar.path), "cpu", "float32", threads=1,
-                                                       register_threads=2)
+def test_the_process_answers_to_the_bit_however_long_it_is_left_waiting(frames, registrar, one_thread):
+    """Taken at once or a second later (the refinement still running), the process registers on the same
+    threads, so the answer is the same to the last bit, and the same as model_step's here on those threads
+    (one and two threads differ in the last bit: the pose must not follow timing)."""
+    child = ModelProcess(str(registrar.path), "cpu", "float32", threads=1, register_threads=2)
     pre = registrar.preprocess
     try:
         first = child.start(frames[0].points, pre, [0], None)()
@@ -167,13 +167,14 @@ def test_the_process_registers_on_more_threads_only_while_this_process_waits(fra
         yaws = child.hypotheses(frames[1].points, pre, 0, [30.0], first.handle)[0][1]
     finally:
         child.close()
-    assert (waited.register_threads, busy.register_threads) == (2, 1)
-    here_first = local.start(frames[0].points, pre, [0], None)()
-    here = local.start(frames[1].points, pre, [0], here_first.handle)().relative
-    np.testing.assert_allclose(waited.relative, here, atol=1e-5)
-    np.testing.assert_allclose(busy.relative, here, atol=1e-5)
-    np.testing.assert_allclose(yaws, local.hypotheses(frames[1].points, pre, 0, [30.0], here_first.handle)[0][1],
-                               atol=1e-5)
+    np.testing.assert_array_equal(busy.relative, waited.relative)
+    here_first = model_step(registrar, frames[0].points, pre, [0], None)[0]
+    here = model_step(registrar, frames[1].points, pre, [0], here_first, register_threads=2)[1]
+    np.testing.assert_array_equal(waited.relative, here)
+    local = LocalModel(registrar)
+    with torch_threads(2):
+        here_yaws = local.hypotheses(frames[1].points, pre, 0, [30.0], here_first)[0][1]
+    np.testing.assert_array_equal(yaws, here_yaws)
 
 
 def test_model_passes_run_alike_in_the_process_and_move_the_estimate(frames, registrar, one_thread):

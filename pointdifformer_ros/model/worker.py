@@ -37,7 +37,6 @@ class ModelOutcome:
     relative: np.ndarray | None
     quality: float
     timings_ms: dict[str, float] = field(default_factory=dict)
-    register_threads: int | None = None  # torch threads the registration ran on (None: as set, or none ran)
 
 
 @contextlib.contextmanager
@@ -58,12 +57,10 @@ def torch_threads(threads: int | None) -> Iterator[None]:
 
 def model_step(registrar: Registrar, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
                previous: list[object] | None, passes: int = 1,
-               register_threads: Callable[[], int | None] | None = None) -> tuple[
-                   list[object], np.ndarray | None, float, dict[str, float], int | None]:
+               register_threads: int | None = None) -> tuple[list[object], np.ndarray | None, float, dict[str, float]]:
     """Sample, encode and (with a previous scan's encodings) register, ``passes`` times
-    (:func:`register_passes`): (encodings, relative, quality, ms, registration threads).
-    ``register_threads``, asked once the scan is encoded, gives the registration's torch threads
-    (None: as set)."""
+    (:func:`register_passes`): (encodings, relative, quality, ms). The registration runs on
+    ``register_threads`` torch threads (None: as set)."""
     t0 = time.perf_counter()
     sampled = preprocess_samplings(points, preprocess, seeds)
     t1 = time.perf_counter()
@@ -71,16 +68,15 @@ def model_step(registrar: Registrar, points: np.ndarray, preprocess: PreprocessC
     t2 = time.perf_counter()
     timings = {"preprocess": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3}
     if previous is None:
-        return encoded, None, 0.0, timings, None
-    threads = register_threads() if register_threads is not None else None
-    with torch_threads(threads):
+        return encoded, None, 0.0, timings
+    with torch_threads(register_threads):
         regs = [register_passes(registrar, p, c, s, passes) for p, c, s in zip(previous, encoded, sampled)]
     timings["register"] = (time.perf_counter() - t2) * 1e3
     good = [r for r in regs if r.valid and np.isfinite(r.rotation).all() and np.isfinite(r.translation).all()]
     if not good:
-        return encoded, None, 0.0, timings, threads
+        return encoded, None, 0.0, timings
     quality = sum(float(r.quality) for r in good) / len(regs)  # an invalid sampling counts as quality 0
-    return encoded, average_registrations(good), quality, timings, threads
+    return encoded, average_registrations(good), quality, timings
 
 
 def yaw_hypotheses(registrar: Registrar, points: np.ndarray, preprocess: PreprocessConfig, seed: int,
@@ -138,30 +134,26 @@ class ModelProcess:
     one) are kept there. The child is a fresh interpreter (``python -m``), not a fork or a
     multiprocessing spawn: neither ROS threads nor the caller's main module are carried into it.
 
-    Threads: the child samples and encodes on ``threads`` torch threads, beside the refinement. When
-    this process has begun to wait for the result (it says so on a second channel) by the time the
-    scan is encoded, the registration runs on ``register_threads``: the cores the refinement has left
-    serve it. Otherwise it stays on ``threads``, as more would compete with the refinement (measured on
-    2 cores: with 256 points, where the model finishes first, two threads cost 11-23 ms a scan; with
-    512, where the refinement does, they save 13). Recovery's hypotheses are always waited for."""
+    Threads: the child samples and encodes on ``threads`` torch threads, beside the refinement, and
+    registers (recovery's hypotheses too) on ``register_threads``, by the time the refinement is mostly
+    done (on 2 cores with 512 points two threads save ~13 ms a scan). The count is fixed, not chosen by
+    whether the refinement already waits: torch's reductions on one and on two threads differ in the
+    last bit, and the pose must not depend on timing (same scans, same poses)."""
 
     def __init__(self, path: str, device: str = "cpu", precision: str = "auto", threads: int = 1,
                  register_threads: int = 1):
         ours, theirs = socket.socketpair()
-        waiting, waiting_child = socket.socketpair()
         package_root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
         self._process = subprocess.Popen(
             [sys.executable, "-m", "pointdifformer_ros.model.worker", str(theirs.fileno()), str(path), device,
-             precision, str(int(threads)), str(int(register_threads)), str(waiting_child.fileno())],
-            pass_fds=[theirs.fileno(), waiting_child.fileno()], env=env, stdin=subprocess.DEVNULL)
+             precision, str(int(threads)), str(int(register_threads))],
+            pass_fds=[theirs.fileno()], env=env, stdin=subprocess.DEVNULL)
         theirs.close()
-        waiting_child.close()
         self._conn = Connection(ours.detach())
-        self._waiting = Connection(waiting.detach())
         self._pending = False
         self._next = 0
-        self._closer = weakref.finalize(self, _stop, self._process, self._conn, self._waiting)
+        self._closer = weakref.finalize(self, _stop, self._process, self._conn)
         self._receive()  # the model loaded (or its UserError)
 
     def start(self, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
@@ -177,12 +169,8 @@ class ModelProcess:
             if not self._pending:
                 raise RuntimeError("model step result already taken")
             self._pending = False
-            try:
-                self._waiting.send(handle)  # the child may give the registration more threads
-            except OSError:
-                pass  # it has stopped: _receive says so
-            relative, quality, timings, threads = self._receive()
-            return ModelOutcome(handle, relative, quality, timings, threads)
+            relative, quality, timings = self._receive()
+            return ModelOutcome(handle, relative, quality, timings)
 
         return result
 
@@ -220,13 +208,12 @@ class ModelProcess:
         raise {"scan": ScanError, "user": UserError}.get(kind, RuntimeError)(payload)
 
 
-def _stop(process: subprocess.Popen, conn: Connection, waiting: Connection) -> None:
+def _stop(process: subprocess.Popen, conn: Connection) -> None:
     try:
         conn.send(("close",))
     except OSError:
         pass
     conn.close()
-    waiting.close()
     try:
         process.wait(timeout=5)
     except subprocess.TimeoutExpired:
@@ -234,16 +221,7 @@ def _stop(process: subprocess.Popen, conn: Connection, waiting: Connection) -> N
         process.wait()
 
 
-def _waited_for(waiting: Connection) -> set[int]:
-    """The handles whose results the parent has begun to wait for since the last call (each notice
-    names its step, so one that arrives late for an earlier step is not taken for this one)."""
-    handles = set()
-    while waiting.poll():
-        handles.add(waiting.recv())
-    return handles
-
-
-def _serve(conn: Any, waiting: Connection, path: str, device: str, precision: str, threads: int,
+def _serve(conn: Any, path: str, device: str, precision: str, threads: int,
            register_threads: int) -> None:
     """The model process: load the artifact, then answer requests until "close" or a closed pipe."""
     import torch
@@ -271,12 +249,11 @@ def _serve(conn: Any, waiting: Connection, path: str, device: str, precision: st
         try:
             if message[0] == "step":
                 _, handle, points, preprocess, seeds, previous, passes = message
-                encoded, relative, quality, timings, used = model_step(
-                    registrar, points, preprocess, seeds, encodings.get(previous), passes,
-                    lambda: register_threads if handle in _waited_for(waiting) else threads)
+                encoded, relative, quality, timings = model_step(
+                    registrar, points, preprocess, seeds, encodings.get(previous), passes, register_threads)
                 encodings = {k: v for k, v in encodings.items() if k == previous}
                 encodings[handle] = encoded
-                conn.send(("ok", (relative, quality, timings, used)))
+                conn.send(("ok", (relative, quality, timings)))
             else:
                 _, points, preprocess, seed, yaws, previous, passes = message
                 with torch_threads(register_threads):
@@ -294,6 +271,5 @@ if __name__ == "__main__":
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent closes this one
-    _fd, _path, _device, _precision, _threads, _register_threads, _waiting_fd = sys.argv[1:8]
-    _serve(Connection(int(_fd)), Connection(int(_waiting_fd)), _path, _device, _precision, int(_threads),
-           int(_register_threads))
+    _fd, _path, _device, _precision, _threads, _register_threads = sys.argv[1:7]
+    _serve(Connection(int(_fd)), _path, _device, _precision, int(_threads), int(_register_threads))

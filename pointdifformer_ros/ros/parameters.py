@@ -75,7 +75,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("model_threads", _PIPE.model_threads, "torch threads of the model process for sampling and "
               "encoding, beside the refinement", int_range=(1, 256)),
     ParamSpec("model_register_threads", _PIPE.model_register_threads, "torch threads of the model process for "
-              "the registration once the refinement waits for it (else model_threads), and for recovery", int_range=(1, 256)),
+              "the registration and for recovery", int_range=(1, 256)),
     ParamSpec("model_passes", _PIPE.model_passes, "model passes per pair, each registering the scan moved by "
               "the estimate so far (cost x passes)", int_range=(1, MAX_PASSES)),
     ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
