@@ -100,6 +100,9 @@ train:
   val_batch_size: 8
   keep_epoch_checkpoints: false
   select: basin
+  # BatchNorm keeps the --init model's statistics: on a sensor mix, batch statistics of one pair (used in
+  # training) and the mixed running ones (used in inference) differ (MODEL_CARD.md, runs 6 and 7)
+  freeze_batchnorm: true
 
 loss:
   matching_weight: 1.0

@@ -73,6 +73,24 @@ def test_same_seed_same_losses_and_weights(data_root, tmp_path):
     assert c.losses != a.losses
 
 
+def test_frozen_batchnorm_keeps_its_statistics_through_training_and_validation(data_root, tmp_path):
+    """train.freeze_batchnorm: the running statistics stay those the run began with (here the fresh
+    ones), while every other weight, BatchNorm's affine ones included, learns; without it they move."""
+    runs = {frozen: _run(data_root, tmp_path, f"frozen_{frozen}", steps=4, val_every=2, freeze_batchnorm=frozen)
+            for frozen in (True, False)}
+    frozen, moving = _params(runs[True].module), _params(runs[False].module)
+    # a fresh BatchNorm: running mean 0, running variance 1, affine weight 1
+    start = {k: torch.zeros_like(v) if k.endswith("running_mean") else torch.ones_like(v) for k, v in frozen.items()
+             if ".bn." in k and k.endswith(("running_mean", "running_var", ".weight"))}
+    stats = [k for k in start if not k.endswith(".weight")]
+    affine = [k for k in start if k.endswith(".weight")]
+    assert stats and affine
+    assert all(torch.equal(frozen[k], start[k]) for k in stats)
+    assert not all(torch.equal(moving[k], start[k]) for k in stats)
+    assert not all(torch.equal(frozen[k], start[k]) for k in affine)
+    assert runs[True].losses != runs[False].losses
+
+
 def test_resume_continues_exactly(data_root, tmp_path):
     # 9 consecutive + 3 single-scan pairs / batch 2 = 6 steps per epoch: stop mid-epoch 1, resume into epoch 2
     full = _run(data_root, tmp_path, "full", steps=9, checkpoint_every=4)

@@ -196,6 +196,9 @@ class OptimConfig:
     tf32: bool = True  # CUDA only
     amp: str = "off"  # "bf16": forward and loss under bfloat16 autocast (CUDA or CPU); weights stay float32
     select: str = "rmse"  # best.pt by "rmse" (val_score) or "basin" (share of pairs within 1 m and 5 deg)
+    # BatchNorm layers normalise with their running statistics (from --init) in training too, and keep
+    # them: fine-tuning on a sensor mix then learns under the normalisation that inference uses
+    freeze_batchnorm: bool = False
 
 
 @dataclass(frozen=True)

@@ -164,6 +164,16 @@ def lr_at(step: int, total: int, base: float, sched: ScheduleConfig) -> float:
     return base
 
 
+def set_training(module: nn.Module, freeze_batchnorm: bool = False) -> None:
+    """Training mode; with ``freeze_batchnorm`` the BatchNorm layers stay in eval mode (running
+    statistics used and kept; their affine weights still learn)."""
+    module.train()
+    if freeze_batchnorm:
+        for layer in module.modules():
+            if isinstance(layer, nn.modules.batchnorm._BatchNorm):
+                layer.eval()
+
+
 def eta_line(step: int, end: int, first_step: int, elapsed_s: float, loss: float) -> str:
     """Progress for logs without a bar: step, s/step over this process's steps, ETA and finish time (UTC)."""
     per_step = elapsed_s / max(step - first_step, 1)
@@ -424,6 +434,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
         ddp.average_buffers(module, info)
         val = validate(module, val_loader, device, info, [s.name for s in val_seqs], pair_source,
                        progress=opts.progress and info.is_main, passes=t.val_passes)
+        set_training(module, t.freeze_batchnorm)
         if info.is_main:
             atomic_write_json(out / "val" / f"step_{state['step']:07d}.json",
                         {"step": state["step"], "epoch": state["epoch"] + 1, **val})
@@ -435,7 +446,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
                 checkpoint("best.pt", sync=False)
         return val
 
-    module.train()
+    set_training(module, t.freeze_batchnorm)
     try:
         while state["step"] < end:
             epoch = state["epoch"]
