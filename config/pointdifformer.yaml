@@ -19,7 +19,7 @@ pointdifformer:
     initial_guess: auto         # auto: model + constant velocity, best fit wins | model | velocity (no model pass)
     model_process: true         # the model in its own process, on another core beside the refinement
     model_threads: 1            # torch threads of that process for sampling and encoding (beside the refinement)
-    model_register_threads: 2   # ... for the registration and for recovery
+    model_register_threads: 1   # ... for the registration and for recovery (2 can help on a slow CPU: README, Speed)
     model_passes: 1             # model passes per pair, each on the scan moved by the estimate so far; cost x passes
     # Frames (REP-105). odom_frame is base_frame at the first scan.
     odom_frame: odom

@@ -135,8 +135,8 @@ class ModelProcess:
     multiprocessing spawn: neither ROS threads nor the caller's main module are carried into it.
 
     Threads: the child samples and encodes on ``threads`` torch threads, beside the refinement, and
-    registers (recovery's hypotheses too) on ``register_threads``, by the time the refinement is mostly
-    done (on 2 cores with 512 points two threads save ~13 ms a scan). The count is fixed, not chosen by
+    registers (recovery's hypotheses too) on ``register_threads`` (two help where the refinement waits
+    long for the model; README, Speed). The count is fixed, not chosen by
     whether the refinement already waits: torch's reductions on one and on two threads differ in the
     last bit, and the pose must not depend on timing (same scans, same poses)."""
 

@@ -60,9 +60,10 @@ class PipelineConfig:
     model_process: bool = True
     model_threads: int = 1  # torch threads of the model process for sampling and encoding (beside the refinement)
     # torch threads of the model process for the registration and for recovery (fixed: the count changes
-    # torch's float results in the last bit, so it must not follow timing): on a 2-core AVX2 CPU 2 threads
-    # cut the registration from 48 to 32 ms (pointdifformer bench --threads 1 / 2)
-    model_register_threads: int = 2
+    # torch's float results in the last bit, so it must not follow timing). 1: on a 2-core AVX-512 CPU a
+    # second thread competes with the refinement (pipeline 1.71-1.80x -> 2.04-2.19x KISS-ICP); on a 2-core
+    # AVX2 CPU, where the refinement waits for the model, 1 and 2 were within noise (README, Speed)
+    model_register_threads: int = 1
     # passes of the model per pair: each further one registers the current scan moved by the estimate so
     # far (train_global.yaml's held-out pairs within 1 m / 5 deg: 29.6 % with 1 pass, 44.8 % with 5)
     model_passes: int = 1
