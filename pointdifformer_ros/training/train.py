@@ -434,7 +434,6 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
         ddp.average_buffers(module, info)
         val = validate(module, val_loader, device, info, [s.name for s in val_seqs], pair_source,
                        progress=opts.progress and info.is_main, passes=t.val_passes)
-        set_training(module, t.freeze_batchnorm)
         if info.is_main:
             atomic_write_json(out / "val" / f"step_{state['step']:07d}.json",
                         {"step": state["step"], "epoch": state["epoch"] + 1, **val})

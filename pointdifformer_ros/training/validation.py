@@ -25,7 +25,7 @@ def validate(module: torch.nn.Module, loader: DataLoader, device: torch.device, 
     """Relative-motion metrics (the replay tool's) on the validation pairs, gathered over ranks; with
     ``passes`` > 1 each further pass registers the source moved by the estimate so far (the pipeline's
     ``model_passes``; the loss is the first pass's)."""
-    was_training = module.training
+    modes = [(m, m.training) for m in module.modules()]  # each layer's, e.g. a frozen BatchNorm's eval
     module.eval()
     keys, est, gt, losses = [], [], [], []
     batches = loader
@@ -46,7 +46,8 @@ def validate(module: torch.nn.Module, loader: DataLoader, device: torch.device, 
         est.append(e.numpy())
         gt.append(g.numpy())
         losses.append(np.full(b, float(loss)))
-    module.train(was_training)
+    for m, training in modes:
+        m.train(training)
     local = [np.concatenate(x) if x else np.zeros((0,) + shape) for x, shape in
              ((keys, ()), (est, (4, 4)), (gt, (4, 4)), (losses, ()))]
     gathered = ddp.all_gather_objects(local, info)
