@@ -37,8 +37,12 @@ def print_misses(est: np.ndarray, gt: np.ndarray, name: str) -> None:
 
 
 if __name__ == "__main__":
+    if "--validate-only" not in sys.argv or "--out" not in sys.argv[:-1]:
+        sys.exit("validation_misses.py: needs `train ... --out DIR --validate-only` (one validation, its results in DIR)")
     validation.global_metrics = _recording_global_metrics
     code = main(sys.argv[1:])
+    if code:
+        sys.exit(code)
     # validate() calls global_metrics once over all pairs, then once per source, in the order of the
     # per-source results it writes to OUT/val/step_*.json
     out = Path(sys.argv[sys.argv.index("--out") + 1])
