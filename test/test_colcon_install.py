@@ -101,13 +101,16 @@ def test_installed_node_processes_scans_and_stops_on_sigint(workspace, tmp_path)
             time.sleep(0.1)
         pub = recorder.node.create_publisher(PointCloud2, TOPIC, QoSProfile(depth=10))
         assert recorder.wait_for(lambda: pub.get_subscription_count() > 0, 20.0)
-        stamps = [2_000 * 10**9, 2_000 * 10**9 + 100_000_000]
-        for k, stamp in enumerate(stamps):
-            pub.publish(make_cloud(scene_points(seed=k), stamp, "lidar"))
-            time.sleep(0.1)
-        assert recorder.wait_for(lambda: len(recorder.got("/pointdifformer/odometry")) >= 2, 60.0), \
-            log_path.read_text()
+        # the node subscribes best-effort (SensorDataQoS): a scan may be lost on a loaded host, so scans go
+        # on arriving, 0.1 s apart in stamp, until two poses have come back
+        stamps: list[int] = []
+        for k in range(10):
+            stamps.append(2_000 * 10**9 + k * 100_000_000)
+            pub.publish(make_cloud(scene_points(seed=k), stamps[-1], "lidar"))
+            if recorder.wait_for(lambda: len(recorder.got("/pointdifformer/odometry")) >= 2, 6.0):
+                break
         received = [stamp_ns(m) for m in recorder.got("/pointdifformer/odometry")]
+        assert len(received) >= 2, log_path.read_text()
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
@@ -118,6 +121,6 @@ def test_installed_node_processes_scans_and_stops_on_sigint(workspace, tmp_path)
             returncode = proc.wait()
         recorder.close()
     log = log_path.read_text()
-    assert received == stamps
+    assert received == sorted(set(received)) and set(received) <= set(stamps)  # each pose stamped as its scan
     assert "shipped model" in log and f"'{TOPIC}'" in log
     assert returncode == 0 and "Traceback" not in log, log

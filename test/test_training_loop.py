@@ -314,6 +314,9 @@ def test_global_distribution_resumes_exactly_and_validates_bias_per_motion(data_
     bins = val["tx_bias_by_motion_cm"]
     assert sum(b["pairs"] for b in bins.values()) == val["pairs"]
     assert 0.0 <= val["rr_5deg_1m"] <= 1.0 and val["tx_bias_cm"] is not None
+    two = val["two_scans"]  # the frame-gap pairs only, without the synthetic motions of one scan
+    assert two["pairs"] == 3 + 1 and sum(b["pairs"] for b in two["tx_bias_by_motion_cm"].values()) == 4
+    assert two["tx_bias_cm"] is not None and two["tx_bias_cm"] != val["tx_bias_cm"]
 
 
 def test_validate_only_scores_given_weights_and_trains_nothing(data_root, tmp_path):

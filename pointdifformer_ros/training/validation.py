@@ -57,6 +57,13 @@ def validate(module: torch.nn.Module, loader: DataLoader, device: torch.device, 
     result: dict[str, Any] = {"pairs": int(len(k)), "loss": float(lo.mean()) if len(lo) else None}
     result.update(global_metrics(e, g))
     result["tx_bias_by_motion_cm"] = motion_bias(e, g)
+    # Pairs of two different scans (the frame-gap pairs; the rest pair two samplings of one scan): the
+    # cross-viewpoint matching that real consecutive scans ask for, and where a forward bias shows.
+    base = getattr(loader.dataset, "base", None)
+    if isinstance(base, PairDataset):
+        sel = k < len(base.pairs)
+        result["two_scans"] = {"pairs": int(sel.sum()), **global_metrics(e[sel], g[sel]),
+                               "tx_bias_by_motion_cm": motion_bias(e[sel], g[sel])}
     per_source = {}
     for si, name in enumerate(names):
         sel = pair_source[k] == si
