@@ -21,6 +21,8 @@ pointdifformer:
     model_threads: 1            # torch threads of that process for sampling and encoding (beside the refinement)
     model_register_threads: 1   # ... for the registration and for recovery (2 can help on a slow CPU: README, Speed)
     model_passes: 1             # model passes per pair, each on the scan moved by the estimate so far; cost x passes
+    recovery_fit: 0.4           # the best initial guess fits below this: try the yaw hypotheses (README, Recovery); 0 disables
+    recovery_yaws_deg: [30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 180.0]  # one model pass each; [] disables
     # Frames (REP-105). odom_frame is base_frame at the first scan.
     odom_frame: odom
     base_frame: base_link

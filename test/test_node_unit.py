@@ -187,6 +187,9 @@ def test_params_file_loads_through_rcl_to_the_defaults(ros):
     ({"queue_size": 0}, "queue_size must be in [1, 1000]"),
     ({"num_points": 1024.5}, "num_points must be a int"),
     ({"frobnicate": 1}, "unknown parameter(s): frobnicate"),
+    ({"recovery_fit": 1.5}, "recovery_fit must be in [0.0, 1.0]"),
+    ({"recovery_yaws_deg": [30.0, 200.0]}, "parameter recovery_yaws_deg must be finite degrees in [-180, 180]"),
+    ({"recovery_yaws_deg": ["a"]}, "recovery_yaws_deg must be a list of numbers"),
 ])
 def test_bad_settings_give_one_line_naming_the_parameter(values, message):
     with pytest.raises(UserError) as err:
@@ -198,6 +201,7 @@ def test_bad_settings_give_one_line_naming_the_parameter(values, message):
     (["-p", "num_points:=5"], "parameter num_points"),  # outside the descriptor's range
     (["-p", "max_range:=abc"], "parameter max_range"),  # wrong type
     (["-p", "base_to_lidar:=[0,0,0,0,0,0,1]"], "parameter base_to_lidar"),  # integers, not doubles
+    (["-p", "recovery_yaws_deg:=[30,-30]"], "parameter recovery_yaws_deg"),
 ])
 def test_bad_command_line_parameters_raise_user_error(ros, args, message):
     with pytest.raises(UserError, match=message.replace("[", r"\[")):

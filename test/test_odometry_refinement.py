@@ -192,3 +192,45 @@ def test_recovery_refuses_mirror_solutions_that_fit_alike():
     assert mirror_twin([truth, twin], truth, 0.05) is twin
     assert mirror_twin([truth, near], truth, 0.05) is None  # 60 deg apart: not a mirror
     assert mirror_twin([truth, Alignment(twin.relative, 0.3, "x")], truth, 0.05) is None  # fits far worse
+
+
+class _TurnedModel:
+    """Recovery's model stand-in: each hypothesis returns the scan turned by its yaw."""
+
+    def hypotheses(self, points, preprocess, seed, yaws, previous, passes):
+        return [(y, make_pose(Rotation.from_euler("z", y, degrees=True).as_matrix(), [1.0, 0, 0])) for y in yaws]
+
+
+@pytest.mark.parametrize("primary_fit, expected", [(0.35, "model"), (0.2, "mirror")])
+def test_a_mirror_in_the_recovery_keeps_a_primary_guess_that_fits(primary_fit, expected):
+    """Recovery runs below recovery_fit (0.4), above min_fit (0.3) too. When its hypotheses find
+    mirror solutions that fit alike, a primary guess that fits (>= min_fit) stands; one that does not
+    gives no pick at all (the map is rebuilt)."""
+    pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", recovery_yaws_deg=(0.0, 180.0)))
+    pipeline._model, pipeline._previous = _TurnedModel(), ["encoded"]
+    pipeline.refiner.coarse = lambda scan, guess, candidate: Alignment(guess, primary_fit, candidate)
+    primary = Alignment(make_pose(np.eye(3), [1.0, 0, 0]), primary_fit, "model")
+    chosen = pipeline._recover(None, None, [primary], primary)
+    assert chosen.candidate == expected and pipeline.stats.recoveries == 1 and pipeline.stats.mirrors == 1
+    assert chosen.fit == (primary_fit if expected == "model" else 0.0)
+
+
+def test_recovery_fit_gates_the_yaw_hypotheses(urban, model):
+    """recovery_fit 0: a 180 deg knock is not recovered (the map is rebuilt); recovery_fit 1: the
+    hypotheses run wherever the guesses are refined, and a primary guess that is right still wins."""
+    frames = urban[:9]
+    half_turn = {8: make_pose(Rotation.from_euler("z", 180.0, degrees=True).as_matrix(), np.zeros(3))}
+    never = OdometryPipeline(model, PipelineConfig(recovery_fit=0.0))
+    try:
+        results, _ = _run(never, frames, half_turn)
+    finally:
+        never.close()
+    assert never.stats.recoveries == 0 and results[8].candidate == "fallback" and never.stats.map_restarts == 1
+    turn = {8: make_pose(Rotation.from_euler("z", 30.0, degrees=True).as_matrix(), np.zeros(3))}
+    always = OdometryPipeline(model, PipelineConfig(recovery_fit=1.0, model_passes=2))
+    try:
+        results, truths = _run(always, frames, turn)
+    finally:
+        always.close()
+    translation, rotation = _errors(results[8].relative, truths[8])
+    assert always.stats.recoveries >= 1 and translation < 0.3 and rotation < 1.0 and always.stats.map_restarts == 0

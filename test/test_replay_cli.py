@@ -238,3 +238,15 @@ def test_error_existing_output_and_bad_options(kitti_root, tmp_path, capsys):
     assert "does not exist" in _one_line_error(capsys)
     assert replay([kitti_root, "--no-model", "--baseline", "icp", "--robustness", "--noise-sigma", "0.1"]) == 2
     _one_line_error(capsys)
+
+
+@pytest.mark.parametrize("flag, value, message", [
+    ("--recovery-yaws", "30,200", "each yaw must be in [-180, 180] degrees"),
+    ("--recovery-fit", "high", "expected a number in [0, 1]"),
+    ("--knocks", "22.5", "expected YAW_DEG,SHIFT_M[,PROB]"),
+])
+def test_bad_flag_values_name_the_flag(kitti_root, capsys, flag, value, message):
+    with pytest.raises(SystemExit) as stop:
+        replay([kitti_root, flag, value])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and f"argument {flag}: {message}" in err and "Traceback" not in err

@@ -72,14 +72,21 @@ def _non_negative(text: str) -> float:
     return value
 
 
-def _max_gap(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer number of frames, got {text!r}") from None
-    if not 0 <= value <= 1000:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1000], got {value}")
-    return value
+def _bounded(kind: Callable[[str], float], low: float, high: float, what: str) -> Callable[[str], float]:
+    """An argparse type: ``kind(text)`` within [low, high] (NaN is outside)."""
+    def parse(text: str) -> float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be in [{low}, {high}], got {value}")
+        return value
+    return parse
+
+
+_max_gap = _bounded(int, 0, 1000, "an integer number of frames")
+_fraction = _bounded(float, 0, 1, "a number in [0, 1]")
 
 
 def _knocks(text: str) -> Knocks:
@@ -93,6 +100,16 @@ def _knocks(text: str) -> Knocks:
     if not (0 <= yaw <= 180 and 0 <= shift <= 1000 and 0 < prob <= 1):
         raise argparse.ArgumentTypeError(f"need 0 <= YAW_DEG <= 180, 0 <= SHIFT_M <= 1000, 0 < PROB <= 1, got {text!r}")
     return Knocks(yaw, shift, prob)
+
+
+def _yaws(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",")) if text.strip() else ()
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated degrees, e.g. 30,-30,180, got {text!r}") from None
+    if not all(math.isfinite(v) and -180 <= v <= 180 for v in values):
+        raise argparse.ArgumentTypeError(f"each yaw must be in [-180, 180] degrees, got {text!r}")
+    return values
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -145,6 +162,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--model-passes", type=int, default=PipelineConfig.model_passes,
                      help="model: passes per pair, each on the scan moved by the estimate so far "
                           "(default %(default)s; cost x passes)")
+    out.add_argument("--recovery-fit", type=_fraction, default=PipelineConfig.recovery_fit,
+                     help="refinement: the yaw-hypothesis recovery runs when the best initial guess fits below "
+                          "this (default %(default)s; 0: never)")
+    out.add_argument("--recovery-yaws", type=_yaws, default=PipelineConfig.recovery_yaws_deg, metavar="DEG,DEG,...",
+                     help="refinement: the recovery's yaw hypotheses, one model pass each (default "
+                          f"{','.join(f'{y:g}' for y in PipelineConfig.recovery_yaws_deg)}; '' for none)")
     out.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -228,12 +251,13 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.model_passes <= MAX_PASSES:
         raise UserError(f"--model-passes must be in [1, {MAX_PASSES}], got {args.model_passes}")
     config = replay_pipeline_config(None, args.seed, args.samplings, args.refinement, args.initial_guess,
-                                    args.model_passes)
+                                    args.model_passes, args.recovery_fit, args.recovery_yaws)
     registrar, model_pre, model_info = (None, None, None)
     if MODEL_METHOD in names and config.uses_model:  # before the input: a missing model fails before a demo simulation
         registrar, model_pre, model_info = _load_model(args)
         model_info.update(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess,
-                          model_passes=args.model_passes)
+                          model_passes=args.model_passes, recovery_fit=args.recovery_fit,
+                          recovery_yaws_deg=list(args.recovery_yaws))
     factory, input_info = _open_input(args)
     reader = factory()
     cuda = (args.device if registrar is None else registrar.device).startswith("cuda")

@@ -33,6 +33,7 @@ MAX_PASSES = 10
 REFINEMENTS = ("map", "none")
 INITIAL_GUESSES = ("auto", "model", "velocity")
 DEFAULT_RECOVERY_YAWS = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 180.0)
+DEFAULT_RECOVERY_FIT = 0.4
 # The odometry frame is the chain's first scan, so its pose is exact; a tiny variance keeps the
 # accumulated covariance positive definite, as downstream filters require.
 ORIGIN_VARIANCE = 1e-9
@@ -48,7 +49,11 @@ class PipelineConfig:
     refinement: str = "map"  # map: the model's proposal refined against a local map; none: the model alone
     initial_guess: str = "auto"  # auto: model and constant velocity, best fit wins; or only one of them
     refine: RefinementConfig = field(default_factory=RefinementConfig)
-    recovery_yaws_deg: tuple[float, ...] = DEFAULT_RECOVERY_YAWS  # tried when no primary candidate fits
+    recovery_yaws_deg: tuple[float, ...] = DEFAULT_RECOVERY_YAWS  # tried when the primary guesses fit poorly
+    # the yaw hypotheses run when the best primary guess fits below this (0: never). Above min_fit on
+    # purpose: a wrong local minimum can fit just over it, where right alignments of the simulated
+    # tuning drives (README, Recovery) fit 0.43 or more
+    recovery_fit: float = DEFAULT_RECOVERY_FIT
     # translation condition number above which the geometry counts as degenerate: replay medians
     # (metrics.json condition_median) 8.9 on real KITTI, 93.5 on the simulated highway, 166 in the corridor
     degenerate_condition: float = 150.0
@@ -81,7 +86,10 @@ class PipelineConfig:
         _check_count("model_register_threads", self.model_register_threads)
         _check_count("model_passes", self.model_passes, MAX_PASSES)
         if not all(np.isfinite(self.recovery_yaws_deg)) or any(abs(y) > 180 for y in self.recovery_yaws_deg):
-            raise UserError(f"recovery yaws must be finite degrees in [-180, 180], got {list(self.recovery_yaws_deg)}")
+            raise UserError(f"recovery_yaws_deg must be finite degrees in [-180, 180], "
+                            f"got {list(self.recovery_yaws_deg)}")
+        if not 0.0 <= self.recovery_fit <= 1.0:  # also rejects NaN
+            raise UserError(f"recovery_fit must be in [0, 1] (0: no recovery), got {self.recovery_fit}")
 
     @property
     def uses_model(self) -> bool:
@@ -276,8 +284,9 @@ class OdometryPipeline:
             if not alignments:
                 raise ScanError("no initial guess (the model gave no valid registration); scan skipped, chain kept")
             best = _best(alignments, c.tie)
-            if best.fit < c.min_fit and cfg.recovery_yaws_deg and self._model is not None and self._previous is not None:
-                best = self._recover(scan, points, alignments)
+            if (best.fit < cfg.recovery_fit and cfg.recovery_yaws_deg and self._model is not None
+                    and self._previous is not None):
+                best = self._recover(scan, points, alignments, best)
             fine = None
         timings["coarse"] = (time.perf_counter() - t1) * 1e3  # the guesses refined coarse (and recovery)
         t2 = time.perf_counter()
@@ -328,8 +337,10 @@ class OdometryPipeline:
         again = refiner.fine(redone, refiner.coarse(redone, found.relative, found.candidate))
         return (redone, again) if again.fit >= found.fit - c.tie else (scan, found)
 
-    def _recover(self, scan: PreparedScan, points: np.ndarray, alignments: list[Alignment]) -> Alignment:
-        """No primary guess fits: the model on the scan turned by each recovery yaw, each refined coarse."""
+    def _recover(self, scan: PreparedScan, points: np.ndarray, alignments: list[Alignment],
+                 primary: Alignment) -> Alignment:
+        """The primary guesses fit poorly (best: ``primary``): the model on the scan turned by each
+        recovery yaw, each refined coarse; a primary guess still wins a tie."""
         assert self._model is not None and self.refiner is not None
         t0 = time.perf_counter()
         cfg = self.config
@@ -341,6 +352,8 @@ class OdometryPipeline:
         best = _best(alignments, cfg.refine.tie)
         if mirror_twin(alignments, best, cfg.refine.ambiguity) is not None:
             self.stats.mirrors += 1
+            if primary.fit >= cfg.refine.min_fit:
+                return primary  # the hypotheses cannot tell mirrors apart: keep what fitted without them
             return Alignment(best.relative, 0.0, "mirror")  # a symmetric scene: refuse to pick, fall back
         return best
 

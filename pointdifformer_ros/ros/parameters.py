@@ -78,6 +78,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "the registration and for recovery", int_range=(1, 256)),
     ParamSpec("model_passes", _PIPE.model_passes, "model passes per pair, each registering the scan moved by "
               "the estimate so far (cost x passes)", int_range=(1, MAX_PASSES)),
+    ParamSpec("recovery_fit", _PIPE.recovery_fit, "the recovery (the model on the scan turned by each of "
+              "recovery_yaws_deg) runs when the best initial guess fits below this; 0 disables it",
+              float_range=(0.0, 1.0)),
+    ParamSpec("recovery_yaws_deg", list(_PIPE.recovery_yaws_deg), "yaw hypotheses of the recovery (deg, in "
+              "[-180, 180]; one model pass each); [] disables it", convert=lambda v: tuple(float(x) for x in v)),
     ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
     ParamSpec("base_frame", "base_link", "robot frame the odometry is expressed for"),
     ParamSpec("lidar_frame", "", "LiDAR frame; empty = the cloud's header.frame_id"),
@@ -132,7 +137,8 @@ class _Settings:
                               max_time_gap=self.max_time_gap, reset_on_backwards=self.reset_on_backwards,
                               refinement=self.refinement, initial_guess=self.initial_guess,
                               model_process=self.model_process, model_threads=self.model_threads,
-                              model_register_threads=self.model_register_threads, model_passes=self.model_passes)
+                              model_register_threads=self.model_register_threads, model_passes=self.model_passes,
+                              recovery_fit=self.recovery_fit, recovery_yaws_deg=self.recovery_yaws_deg)
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> Any:
@@ -147,7 +153,8 @@ class _Settings:
         v = {name: values.get(name, spec.default) for name, spec in specs.items()}
         for name, spec in specs.items():
             if spec.default is not None and not _has_type(v[name], type(spec.default)):
-                raise UserError(f"parameter {name} must be a {type(spec.default).__name__}, got {v[name]!r}")
+                kind = "list of numbers" if isinstance(spec.default, list) else type(spec.default).__name__
+                raise UserError(f"parameter {name} must be a {kind}, got {v[name]!r}")
             if spec.choices and v[name] not in spec.choices:
                 raise UserError(f"parameter {name} must be one of {', '.join(spec.choices)}, got {v[name]!r}")
             low, high = spec.float_range or spec.int_range or (None, None)
@@ -165,7 +172,12 @@ class _Settings:
             PreprocessConfig(**{name: specs[name].setting(v[name]) for name in PREPROCESS_PARAMETERS})
         except UserError as exc:
             raise UserError(f"parameter {str(exc).removeprefix('preprocess.')}") from None
-        return cls(**{name: spec.setting(v[name]) for name, spec in specs.items()})
+        settings = cls(**{name: spec.setting(v[name]) for name, spec in specs.items()})
+        try:
+            settings.pipeline  # noqa: B018 (the pipeline's own checks, e.g. of recovery_yaws_deg)
+        except UserError as exc:
+            raise UserError(f"parameter {exc}") from None
+        return settings
 
 
 NodeSettings = _settings_class()
@@ -176,6 +188,8 @@ def _has_type(value: Any, expected: type) -> bool:
         return isinstance(value, (int, float)) and not isinstance(value, bool)
     if expected is int:
         return isinstance(value, int) and not isinstance(value, bool)
+    if expected is list:
+        return isinstance(value, (list, tuple)) and all(_has_type(x, float) for x in value)
     return isinstance(value, expected)
 
 
@@ -194,6 +208,9 @@ def declare_settings(node: Node) -> NodeSettings:
             if "of type 'INTEGER" in text and "expecting type 'DOUBLE" in text:
                 text += " (write it with a decimal point, e.g. 5.0 rather than 5)"
             raise UserError(f"parameter {spec.name}: {text}") from None
+    for spec in PARAMETERS:  # arrays come back as array.array; "[]" in a params file as unset
+        if isinstance(spec.default, list):
+            values[spec.name] = [] if values[spec.name] is None else list(values[spec.name])
     if values["base_to_lidar"] is not None:
         values["base_to_lidar"] = list(values["base_to_lidar"])
         if not values["base_to_lidar"]:
