@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The retraining chain of MODEL_CARD.md as one command: from a warm start (the shipped model), runs 9-13
 # and the first 250 steps of run 15 on config/train_global_hdl64.yaml, each warm-started from the last
-# checkpoint of the one before, then the export. Resumable: a finished run is skipped; to continue an
-# interrupted one, rerun its line by hand with --resume OUT/RUNn/checkpoints/last.pt.
+# checkpoint of the one before, then the export. Resumable: run it again after an interruption and a
+# finished run is skipped, an unfinished one continues from its last checkpoint (--resume, bit for bit).
 #
 #   OMP_NUM_THREADS=2 scripts/chain_release.sh pointdifformer_ros/models/pointdifformer.pt2 runs/chain   # ~2 h on 2 cores
 #
@@ -10,7 +10,7 @@
 # it does not touch the training stream, so the weights do not depend on it.
 set -euo pipefail
 if [ $# -ne 2 ] || [ ! -f "$1" ]; then
-  echo "usage: $0 PREVIOUS_RELEASE.pt2 OUT_DIR" >&2
+  echo "usage: $0 WARM_START.pt2 OUT_DIR" >&2
   exit 2
 fi
 INIT=$(realpath "$1")
@@ -26,21 +26,23 @@ FAST=(--val-passes 1 --cache "$OUT/cache")
 YAW='data.single_scan={ratio: 0.5, translation: [1.0, 2.0, 0.5], roll_deg: [0.0, 5.0], pitch_deg: [0.0, 5.0], yaw_deg: [0.0, 45.0]}'
 NOMOTION='data.motion={ratio: 0.0, max_translation: 2.0, z: 0.2, yaw_deg: 5.0, roll_pitch_deg: 2.0, forward_prob: 0.0, forward_cone_deg: 30.0}'
 WIDE=(--set "$YAW" --set 'data.gaps=[1,2,3,5,8]' --set data.src_offset_yaw_deg=20.0 --set "$NOMOTION")
-finished() { [ -f "$OUT/$1/summary.json" ] && [ -f "$OUT/$1/checkpoints/last.pt" ]; }
-finished RUN9 || "$P" train --config $CFG --out "$OUT/RUN9" --init "$INIT" "${SMALL[@]}" "${FAST[@]}" \
-  --steps 3000 --set train.val_every=3000
-finished RUN10 || "$P" train --config $CFG --out "$OUT/RUN10" --init "$OUT/RUN9/checkpoints/last.pt" "${SMALL[@]}" \
-  "${FAST[@]}" --steps 2500 --set train.val_every=2500 --set "$YAW"
-for run in RUN11 RUN12; do
-  previous=$([ $run = RUN11 ] && echo RUN10 || echo RUN11)
-  finished $run || "$P" train --config $CFG --out "$OUT/$run" --init "$OUT/$previous/checkpoints/last.pt" \
-    "${SMALL[@]}" "${FAST[@]}" --steps 1500 --set train.val_every=1500 --set "${YAW/ratio: 0.5/ratio: 0.25}" \
-    --set "$NOMOTION"
-done
-finished RUN13 || "$P" train --config $CFG --out "$OUT/RUN13" --init "$OUT/RUN12/checkpoints/last.pt" "${SMALL[@]}" \
-  "${WIDE[@]}" "${FAST[@]}" --steps 3000 --set train.val_every=3000
-finished RUN15 || "$P" train --config $CFG --out "$OUT/RUN15" --init "$OUT/RUN13/checkpoints/last.pt" "${SMALL[@]}" \
-  "${FAST[@]}" --steps 500 --set train.val_every=250 --set "${YAW/ratio: 0.5/ratio: 0.25}" --set "$NOMOTION" \
+# stage RUN FROM ARGS...: train OUT/RUN from FROM (a .pt2 or a run's name) unless it has finished
+stage() {
+  local run=$1 from=$2
+  shift 2
+  [ -f "$OUT/$run/summary.json" ] && return 0
+  [ -f "$from" ] || from="$OUT/$from/checkpoints/last.pt"
+  local start=(--init "$from")
+  [ -f "$OUT/$run/checkpoints/last.pt" ] && start=(--resume "$OUT/$run/checkpoints/last.pt")
+  "$P" train --config $CFG --out "$OUT/$run" "${start[@]}" "${SMALL[@]}" "$@" "${FAST[@]}"
+}
+NARROW=(--set "${YAW/ratio: 0.5/ratio: 0.25}" --set "$NOMOTION")
+stage RUN9 "$INIT" --steps 3000 --set train.val_every=3000
+stage RUN10 RUN9 --steps 2500 --set train.val_every=2500 --set "$YAW"
+stage RUN11 RUN10 --steps 1500 --set train.val_every=1500 "${NARROW[@]}"
+stage RUN12 RUN11 --steps 1500 --set train.val_every=1500 "${NARROW[@]}"
+stage RUN13 RUN12 "${WIDE[@]}" --steps 3000 --set train.val_every=3000
+stage RUN15 RUN13 --steps 500 --set train.val_every=250 "${NARROW[@]}" \
   --set train.lr=3.0e-5 --set train.schedule.min_lr=3.0e-6 --stop-after 250
 "$P" export --checkpoint "$OUT/RUN15/checkpoints/last.pt" --out "$OUT/pointdifformer.pt2"
 echo "exported $OUT/pointdifformer.pt2"

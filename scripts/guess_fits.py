@@ -18,6 +18,7 @@ import numpy as np
 from pointdifformer_ros.atomic import atomic_write_json
 from pointdifformer_ros.datasets import open_sequence
 from pointdifformer_ros.evaluation import runner
+from pointdifformer_ros.evaluation.metrics import pair_errors
 from pointdifformer_ros.evaluation.replay import _knocks
 from pointdifformer_ros.evaluation.robustness import Perturbation
 from pointdifformer_ros.geometry import invert
@@ -28,9 +29,9 @@ RIGHT_M, RIGHT_DEG = 0.3, 1.0
 
 
 def errors(relative: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    delta = invert(truth) @ np.asarray(relative)
-    angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
-    return float(np.linalg.norm(delta[:3, 3])), float(angle)
+    """Translation (m) and rotation (deg) error, as replay counts its failures."""
+    e = pair_errors(relative, truth)
+    return float(e.rte_m[0]), float(e.rre_deg[0])
 
 
 def record(sequence: Path, model: str | None, perturbation: Perturbation, seed: int) -> tuple[list[dict], dict]:

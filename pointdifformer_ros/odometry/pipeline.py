@@ -52,7 +52,7 @@ class PipelineConfig:
     recovery_yaws_deg: tuple[float, ...] = DEFAULT_RECOVERY_YAWS  # tried when the primary guesses fit poorly
     # the yaw hypotheses run when the best primary guess fits below this (0: never). Above min_fit on
     # purpose: a wrong local minimum can fit just over it, where right alignments of the simulated
-    # tuning drives (README, Recovery) fit 0.43 or more
+    # tuning drives (README, Recovery) fit 0.40 or more and wrong ones at most 0.25
     recovery_fit: float = DEFAULT_RECOVERY_FIT
     # translation condition number above which the geometry counts as degenerate: replay medians
     # (metrics.json condition_median) 8.9 on real KITTI, 93.5 on the simulated highway, 166 in the corridor
