@@ -212,6 +212,18 @@ def test_ros1_bag(tmp_path):
     _assert_frames(list(seq), stamps, clouds, gts)
 
 
+def test_rosbag2_folder_named_like_a_ros1_bag(tmp_path):
+    """simulate --format bag --out S.bag writes a rosbag2 folder S.bag/; it reads as one, not as ROS 1."""
+    stamps, clouds, gts = _scene(3)
+    frames = [Frame(stamp=ns / 1e9, points=np.column_stack([c["x"], c["y"], c["z"]]), pose=g,
+                    intensity=c["intensity"]) for ns, c, g in zip(stamps, clouds, gts)]
+    write_bag(tmp_path / "drive.bag", frames, progress=False)
+    assert (tmp_path / "drive.bag" / "metadata.yaml").is_file()
+    seq = open_sequence(tmp_path / "drive.bag")
+    assert isinstance(seq, BagSequence)
+    _assert_frames(list(seq), stamps, clouds, gts)
+
+
 def test_ros2_bag_without_definitions_uses_default_typestore(tmp_path):
     stamps, clouds, _ = _scene(2)
     path = write_ros2_bag(tmp_path / "old", _scan_messages(ROS2, stamps, clouds), storage="sqlite3")

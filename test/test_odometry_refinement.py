@@ -234,3 +234,31 @@ def test_recovery_fit_gates_the_yaw_hypotheses(urban, model):
         always.close()
     translation, rotation = _errors(results[8].relative, truths[8])
     assert always.stats.recoveries >= 1 and translation < 0.3 and rotation < 1.0 and always.stats.map_restarts == 0
+
+
+class _NoHypotheses:
+    """Recovery's model stand-in whose yaw hypotheses find nothing."""
+
+    def hypotheses(self, points, preprocess, seed, yaws, previous, passes):
+        return []
+
+
+@pytest.mark.parametrize("shift, mended", [(2.0, True), (0.0, False)])
+def test_recovery_shifts_mend_a_coarse_result_stuck_in_a_wrong_minimum(urban, shift, mended):
+    """A guess 3 m off lands the coarse step in a wrong minimum 2.6 m from the truth (fit below the
+    gate); the recovery's starts shifted by recovery_shift_m reach the truth; with 0 nothing does."""
+    pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", recovery_shift_m=shift))
+    pipeline._model = _NoHypotheses()
+    refiner = pipeline.refiner
+    previous, scan = (refiner.prepare(urban[i].points, urban[i].time, np.zeros(6)) for i in (4, 6))
+    refiner.previous = previous
+    truth = invert(urban[4].pose) @ urban[6].pose
+    primary = refiner.coarse(scan, make_pose(np.eye(3), [0.0, -3.0, 0.0]) @ truth, "model")
+    assert _errors(primary.relative, truth)[0] > 1.0 and primary.fit < refiner.config.min_fit
+    chosen = pipeline._recover(scan, None, [primary], primary)
+    translation, rotation = _errors(chosen.relative, truth)
+    if mended:
+        assert chosen.candidate == "recovery:shift" and translation < 0.05 and rotation < 0.2 and chosen.fit > 0.5
+    else:
+        assert chosen is primary
+    assert pipeline.stats.recoveries == 1 and pipeline.stats.recovery_ms > 0

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any, Iterator, NamedTuple
 
@@ -56,11 +57,18 @@ def open_reader(path: Path) -> Any:
 
     if not path.exists():
         raise UserError(f"{path} does not exist")
+    link = None
+    if path.is_dir() and path.suffix == ".bag":
+        # AnyReader takes any *.bag for ROS 1 by its name; a rosbag2 folder so named (simulate --format bag
+        # --out S.bag) is read through a link without the suffix, kept as long as the reader
+        link = tempfile.TemporaryDirectory(prefix="pointdifformer_bag_")
+        (Path(link.name) / "rosbag2").symlink_to(path.resolve(), target_is_directory=True)
     try:
-        reader = AnyReader([path], default_typestore=default_typestore())
+        reader = AnyReader([Path(link.name) / "rosbag2" if link else path], default_typestore=default_typestore())
         reader.open()
     except Exception as exc:  # rosbags raises several unrelated types for unreadable bags
         raise UserError(f"cannot open bag {path}: {exc}") from None
+    reader.pointdifformer_link = link
     return reader
 
 

@@ -32,7 +32,8 @@ from pointdifformer_ros.evaluation.robustness import PAPER_CROP_BOX, PAPER_NOISE
 from pointdifformer_ros.evaluation.runner import (MODEL_METHOD, MODEL_ONLY_METHOD, MethodRun, OdometryMethod,
                                                   PipelineMethod, ScanToMapMethod, add_pipeline_stats,
                                                   evaluate_run, replay_pipeline_config, run_all, run_method)
-from pointdifformer_ros.odometry.pipeline import INITIAL_GUESSES, MAX_PASSES, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig
+from pointdifformer_ros.odometry.pipeline import (INITIAL_GUESSES, MAX_PASSES, MAX_RECOVERY_SHIFT_M, MAX_SAMPLINGS,
+                                                 REFINEMENTS, PipelineConfig)
 from pointdifformer_ros.optional import require
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.simulator import demo
@@ -87,6 +88,7 @@ def _bounded(kind: Callable[[str], float], low: float, high: float, what: str) -
 
 _max_gap = _bounded(int, 0, 1000, "an integer number of frames")
 _fraction = _bounded(float, 0, 1, "a number in [0, 1]")
+_shift = _bounded(float, 0, MAX_RECOVERY_SHIFT_M, "a distance in metres")
 
 
 def _knocks(text: str) -> Knocks:
@@ -168,6 +170,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--recovery-yaws", type=_yaws, default=PipelineConfig.recovery_yaws_deg, metavar="DEG,DEG,...",
                      help="refinement: the recovery's yaw hypotheses, one model pass each (default "
                           f"{','.join(f'{y:g}' for y in PipelineConfig.recovery_yaws_deg)}; '' for none)")
+    out.add_argument("--recovery-shift", type=_shift, default=PipelineConfig.recovery_shift_m, metavar="M",
+                     help="refinement: then, still below --recovery-fit, coarse again from the best moved this far "
+                          "along +-x and +-y (default %(default)s m; 0: not)")
     out.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -251,13 +256,13 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.model_passes <= MAX_PASSES:
         raise UserError(f"--model-passes must be in [1, {MAX_PASSES}], got {args.model_passes}")
     config = replay_pipeline_config(None, args.seed, args.samplings, args.refinement, args.initial_guess,
-                                    args.model_passes, args.recovery_fit, args.recovery_yaws)
+                                    args.model_passes, args.recovery_fit, args.recovery_yaws, args.recovery_shift)
     registrar, model_pre, model_info = (None, None, None)
     if MODEL_METHOD in names and config.uses_model:  # before the input: a missing model fails before a demo simulation
         registrar, model_pre, model_info = _load_model(args)
         model_info.update(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess,
                           model_passes=args.model_passes, recovery_fit=args.recovery_fit,
-                          recovery_yaws_deg=list(args.recovery_yaws))
+                          recovery_yaws_deg=list(args.recovery_yaws), recovery_shift_m=args.recovery_shift)
     factory, input_info = _open_input(args)
     reader = factory()
     cuda = (args.device if registrar is None else registrar.device).startswith("cuda")

@@ -34,6 +34,8 @@ REFINEMENTS = ("map", "none")
 INITIAL_GUESSES = ("auto", "model", "velocity")
 DEFAULT_RECOVERY_YAWS = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 180.0)
 DEFAULT_RECOVERY_FIT = 0.4
+DEFAULT_RECOVERY_SHIFT_M = 2.0
+MAX_RECOVERY_SHIFT_M = 10.0
 # The odometry frame is the chain's first scan, so its pose is exact; a tiny variance keeps the
 # accumulated covariance positive definite, as downstream filters require.
 ORIGIN_VARIANCE = 1e-9
@@ -54,6 +56,10 @@ class PipelineConfig:
     # purpose: a wrong local minimum can fit just over it, where right alignments of the simulated
     # tuning drives (README, Recovery) fit 0.40 or more and wrong ones at most 0.25
     recovery_fit: float = DEFAULT_RECOVERY_FIT
+    # then, still below recovery_fit, coarse again from the best moved this far along +-x and +-y (m; 0:
+    # not): starts 2.5-5 m off land in a wrong minimum. On four simulated tuning drives (scripts/shift_search.py,
+    # README, Recovery) 2 m mended 246 of 253 such pairs, 1.5 m 234, 0.5 m 89, 3 m 246; none broke a right one
+    recovery_shift_m: float = DEFAULT_RECOVERY_SHIFT_M
     # translation condition number above which the geometry counts as degenerate: replay medians
     # (metrics.json condition_median) 8.9 on real KITTI, 93.5 on the simulated highway, 166 in the corridor
     degenerate_condition: float = 150.0
@@ -90,6 +96,9 @@ class PipelineConfig:
                             f"got {list(self.recovery_yaws_deg)}")
         if not 0.0 <= self.recovery_fit <= 1.0:  # also rejects NaN
             raise UserError(f"recovery_fit must be in [0, 1] (0: no recovery), got {self.recovery_fit}")
+        if not 0.0 <= self.recovery_shift_m <= MAX_RECOVERY_SHIFT_M:
+            raise UserError(f"recovery_shift_m must be in [0, {MAX_RECOVERY_SHIFT_M:g}] m (0: no shifted starts), "
+                            f"got {self.recovery_shift_m}")
 
     @property
     def uses_model(self) -> bool:
@@ -340,7 +349,8 @@ class OdometryPipeline:
     def _recover(self, scan: PreparedScan, points: np.ndarray, alignments: list[Alignment],
                  primary: Alignment) -> Alignment:
         """The primary guesses fit poorly (best: ``primary``): the model on the scan turned by each
-        recovery yaw, each refined coarse; a primary guess still wins a tie."""
+        recovery yaw, each refined coarse; then, if the best still fits below ``recovery_fit``, coarse from
+        it moved by ``recovery_shift_m``. A primary guess still wins a tie."""
         assert self._model is not None and self.refiner is not None
         t0 = time.perf_counter()
         cfg = self.config
@@ -348,8 +358,11 @@ class OdometryPipeline:
                                                  self._previous, cfg.model_passes):
             alignments.append(self.refiner.coarse(scan, guess, f"recovery:{yaw:g}"))
         self.stats.recoveries += 1
-        self.stats.recovery_ms += (time.perf_counter() - t0) * 1e3
         best = _best(alignments, cfg.refine.tie)
+        if best.fit < cfg.recovery_fit and cfg.recovery_shift_m > 0:
+            alignments.extend(self.refiner.shifted(scan, best, cfg.recovery_shift_m, "recovery:shift"))
+            best = _best(alignments, cfg.refine.tie)
+        self.stats.recovery_ms += (time.perf_counter() - t0) * 1e3
         if mirror_twin(alignments, best, cfg.refine.ambiguity) is not None:
             self.stats.mirrors += 1
             if primary.fit >= cfg.refine.min_fit:

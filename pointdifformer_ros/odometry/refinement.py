@@ -225,6 +225,17 @@ class MapRefiner:
         return Alignment(relative, self.fit(scan, relative), candidate, np.asarray(result.H, dtype=np.float64),
                          float(result.error), int(result.num_inliers))
 
+    def shifted(self, scan: PreparedScan, around: Alignment, shift_m: float, candidate: str) -> list[Alignment]:
+        """Coarse from ``around`` moved ``shift_m`` along +-x and +-y of the previous scan's frame: a wrong
+        local minimum (walls sliding along walls) can hold a coarse result a metre from the truth, out of
+        reach of one gate; one of these starts lies within it."""
+        alignments = []
+        for axis, sign in ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0)):
+            start = around.relative.copy()
+            start[axis, 3] += sign * shift_m
+            alignments.append(self.coarse(scan, start, candidate))
+        return alignments
+
     def linearise(self, scan: PreparedScan, alignment: Alignment) -> Alignment:
         """``alignment`` with the GICP normal equations at its pose (one linearisation; the pose stays)."""
         c = self.config

@@ -12,7 +12,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from pointdifformer_ros.errors import UserError
-from pointdifformer_ros.odometry.pipeline import INITIAL_GUESSES, MAX_PASSES, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig
+from pointdifformer_ros.odometry.pipeline import (INITIAL_GUESSES, MAX_PASSES, MAX_RECOVERY_SHIFT_M, MAX_SAMPLINGS,
+                                                 REFINEMENTS, PipelineConfig)
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.ros.conversions import extrinsic_from_list
 
@@ -83,6 +84,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               float_range=(0.0, 1.0)),
     ParamSpec("recovery_yaws_deg", list(_PIPE.recovery_yaws_deg), "yaw hypotheses of the recovery (deg, in "
               "[-180, 180]; one model pass each); [] disables it", convert=lambda v: tuple(float(x) for x in v)),
+    ParamSpec("recovery_shift_m", _PIPE.recovery_shift_m, "then, still below recovery_fit, the refinement starts "
+              "again from the best moved this far along +-x and +-y (m); 0 disables it",
+              float_range=(0.0, MAX_RECOVERY_SHIFT_M)),
     ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
     ParamSpec("base_frame", "base_link", "robot frame the odometry is expressed for"),
     ParamSpec("lidar_frame", "", "LiDAR frame; empty = the cloud's header.frame_id"),
@@ -138,7 +142,8 @@ class _Settings:
                               refinement=self.refinement, initial_guess=self.initial_guess,
                               model_process=self.model_process, model_threads=self.model_threads,
                               model_register_threads=self.model_register_threads, model_passes=self.model_passes,
-                              recovery_fit=self.recovery_fit, recovery_yaws_deg=self.recovery_yaws_deg)
+                              recovery_fit=self.recovery_fit, recovery_yaws_deg=self.recovery_yaws_deg,
+                              recovery_shift_m=self.recovery_shift_m)
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> Any:

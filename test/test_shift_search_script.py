@@ -1,0 +1,30 @@
+"""scripts/shift_search.py: pairs started metres off their true motion, refined coarse, then from the
+recovery's shifted starts; counted against ground truth, seeded."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+from pointdifformer_ros.datasets.kitti import write_kitti_sequence
+from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "shift_search.py"
+
+
+def test_shifted_starts_mend_pairs_started_out_of_reach(tmp_path):
+    spec = importlib.util.spec_from_file_location("shift_search", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    write_kitti_sequence(tmp_path, simulate_sequence(SimConfig(preset="urban", sensor="hdl64", frames=6, seed=4245,
+                                                               traffic=False)))
+    rows = module.run(tmp_path, pairs=12, max_gap=2, shifts=[0.0, 2.0], low=4.0, high=6.0, yaw_deg=3.0, seed=1,
+                      recovery_fit=0.4)
+    assert rows == module.run(tmp_path, pairs=12, max_gap=2, shifts=[0.0, 2.0], low=4.0, high=6.0, yaw_deg=3.0,
+                              seed=1, recovery_fit=0.4)  # seeded: the same pairs and starts
+    assert all(4.0 <= r["start"][0] <= 6.1 and 1 <= r["frames"][1] - r["frames"][0] <= 2 for r in rows)
+    off_before = sum(r["coarse"][3] for r in rows)
+    off_after = sum(r["shifted"]["2"][3] for r in rows)
+    assert off_before >= 2 and off_after < off_before  # some starts are out of one gate's reach; shifts mend them
+    assert sum(r["shifted"]["0"][3] for r in rows) == off_before  # a shift of 0 m restarts where it stopped
+    lines = module.summary(rows, 0.3)
+    assert len(lines) == 3 and lines[0].startswith("12 pairs")
