@@ -84,12 +84,13 @@ def test_dropped_frames_are_bridged_with_a_time_aware_prediction(urban):
 
 
 @pytest.mark.parametrize("yaw, rescuer, passes", [(30.0, "model|recovery", 1), (30.0, "model", 2),
-                                                   (45.0, "recovery", 1), (180.0, "recovery", 1)])
+                                                   (45.0, "model|recovery", 1), (180.0, "recovery", 1)])
 def test_the_model_rescues_a_knock_that_the_motion_prior_cannot(urban, model, yaw, rescuer, passes):
     """Scan 8 seen from a frame turned by ``yaw``: beyond the constant-velocity basin (KISS-ICP's
     step from the prediction still recovers 20 deg here), within the model's with two passes (30 deg)
-    or the yaw-hypothesis recovery's (45 deg, 180 deg: deskewed again in the frame found, else ~0.4 m
-    off). With one pass at 30 deg the model lands at the edge of GICP's coarse basin: on an AVX-512 CPU
+    or the yaw-hypothesis recovery's (180 deg: deskewed again in the frame found, else ~0.4 m off). At 45 deg
+    the shipped weights (trained on turns up to 45 deg) register it themselves, the previous ones needed the
+    recovery. With one pass at 30 deg the model lands at the edge of GICP's coarse basin: on an AVX-512 CPU
     inside, on an AVX2 one ~15 deg off, where recovery steps in; either way the scan is kept."""
     frames = urban[:9]
     knocks = {8: make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))}
