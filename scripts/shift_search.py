@@ -19,12 +19,12 @@ import numpy as np
 
 from pointdifformer_ros.atomic import atomic_write_json
 from pointdifformer_ros.datasets import open_sequence
-from pointdifformer_ros.evaluation.metrics import pair_errors
+from pointdifformer_ros.evaluation.metrics import RECALL_THRESHOLDS, pair_errors
 from pointdifformer_ros.geometry import invert
 from pointdifformer_ros.odometry.pipeline import DEFAULT_RECOVERY_FIT, _best
 from pointdifformer_ros.odometry.refinement import MapRefiner, RefinementConfig
 
-RIGHT_M, RIGHT_DEG = 0.3, 1.0
+RIGHT_DEG, RIGHT_M = RECALL_THRESHOLDS["rr_1deg_0p3m"]  # replay's strict failures: off at >= 0.3 m or 1 deg
 
 
 def off(relative: np.ndarray, truth: np.ndarray) -> tuple[float, float, bool]:

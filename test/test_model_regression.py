@@ -22,8 +22,8 @@ from pointdifformer_ros.simulator.simulate import SimConfig, Simulator
 
 MODEL = os.environ.get("POINTDIFFORMER_TEST_MODEL") or str(shipped_model_path())
 # (|forward bias| max cm on consecutive pairs, forward response min on ~3 m pairs). "shipped": the bars
-# the shipped model passes with a margin (measured: bias -25.3 cm at 1.06 m per pair; it answers 0.57 of
-# a 3.4 m motion; a zero-motion guess answers 0). "target": issue 12's |tx_bias_cm| <= 10 and a response
+# the shipped model passes with a margin (measured, `pytest -q -s` prints them: bias -29.4 cm at 1.06 m per
+# pair; it answers 0.62 of a 3.4 m motion; the previous release -25.3 cm and 0.57; a zero-motion guess answers 0). "target": issue 12's |tx_bias_cm| <= 10 and a response
 # that keeps 3 m pairs inside the refinement's 1 m basin.
 BARS = {"shipped": (35.0, 0.45), "target": (10.0, 0.8)}
 BIAS_MAX_CM, RESPONSE_MIN = BARS[os.environ.get("POINTDIFFORMER_TEST_BARS", "shipped")]
@@ -56,6 +56,7 @@ def test_forward_motion_is_not_shrunk_towards_zero(pairs):
     gt, est = pairs["consecutive"]
     assert gt[:, 0].mean() > 0.8  # the vehicle drives forward about 1 m per scan
     bias_cm = 100.0 * np.mean(est[:, 0] - gt[:, 0])
+    print(f"forward bias {bias_cm:.1f} cm per pair at {gt[:, 0].mean():.2f} m per pair")
     assert abs(bias_cm) <= BIAS_MAX_CM, f"forward bias {bias_cm:.1f} cm per pair"
 
 
@@ -63,5 +64,6 @@ def test_it_answers_a_known_large_motion(pairs):
     gt, est = pairs["large"]
     assert len(gt) >= 15 and np.all(gt[:, 0] >= 0.9 * LARGE_MOTION_M)  # independently sampled scans ~3 m apart
     response = float(np.mean(est[:, 0] / gt[:, 0]))
+    print(f"answers {response:.2f} of a {gt[:, 0].mean():.1f} m forward motion (least {est[:, 0].min():.2f} m)")
     assert response >= RESPONSE_MIN, f"answers {response:.2f} of a {gt[:, 0].mean():.1f} m forward motion"
     assert np.all(est[:, 0] > 0.5), "a 3 m forward motion answered as standing still or backwards"

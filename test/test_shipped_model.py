@@ -4,7 +4,7 @@ Guards the artifact in pointdifformer_ros/models/ against a regression to a netw
 typical motion (the failure of the first release candidate, see MODEL_CARD.md): its errors must stay
 well below the motion itself, it must respond to a known shift of the scan, and registering a pair
 both ways must roughly close the loop. This sequence drives 1.17 m per scan, faster than the held-out
-KITTI 07 segment of the model card, where the model is weaker (RTE RMSE 0.45 of the motion, measured).
+KITTI 07 segment of the model card. `pytest -q -s` prints what it measures.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfi
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
 # Bars with a margin to what the shipped model measures in these tests (shift response 0.71, loop median
-# 49 cm, RTE RMSE 0.45 of the motion). The first release candidate, which regressed "about 1 m forward",
+# 17 cm, RTE RMSE 0.45 of the motion, rotation RMSE 0.481 deg; the previous release 0.70, 43 cm, 0.297 deg). The first release candidate, which regressed "about 1 m forward",
 # fails both diagnostics (on the model card's held-out sequence: 0.32 and 165 cm); a zero-motion guess has
 # RTE 1.0 of the motion.
 SHIFT_RESPONSE_MIN = 0.55
@@ -46,6 +46,8 @@ def test_errors_are_a_small_fraction_of_the_motion(run):
     result = metrics.evaluate(gt, est)
     motion_cm = 100 * np.sqrt(np.mean(np.sum(metrics.relative_motions(gt)[:, :3, 3] ** 2, axis=1)))
     assert motion_cm > 50  # the vehicle really moves
+    print(f"RTE RMSE {result['rte_norm_rmse_cm']:.1f} cm = {result['rte_norm_rmse_cm'] / motion_cm:.2f} of the motion, "
+          f"rotation RMSE {result['rre_rmse_deg']:.3f} deg")
     assert result["rte_norm_rmse_cm"] < MOTION_FRACTION_MAX * motion_cm, (result["rte_norm_rmse_cm"], motion_cm)
     assert result["rre_rmse_deg"] < 0.5 and result["rr_5deg_2m"] == 1.0
 
@@ -53,5 +55,7 @@ def test_errors_are_a_small_fraction_of_the_motion(run):
 def test_it_registers_rather_than_guessing(frames):
     registrar = load_registrar()
     scans = [f.points for f in frames[:8]]
-    assert shift_response(registrar, scans) > SHIFT_RESPONSE_MIN
-    assert np.median(reversal_loop_cm(registrar, scans)) < LOOP_MEDIAN_MAX_CM
+    response, loop_cm = shift_response(registrar, scans), float(np.median(reversal_loop_cm(registrar, scans)))
+    print(f"shift response {response:.2f}, reversal loop median {loop_cm:.0f} cm")
+    assert response > SHIFT_RESPONSE_MIN
+    assert loop_cm < LOOP_MEDIAN_MAX_CM
