@@ -1,6 +1,7 @@
 """The model step in its own process: the same answers as in this process, errors that arrive as they would."""
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -9,9 +10,9 @@ import torch
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.model.runtime import load_registrar
-from pointdifformer_ros.model.worker import LocalModel, ModelProcess, model_step, torch_threads
+from pointdifformer_ros.model.worker import LocalModel, ModelProcess, PointChannel, model_step, torch_threads
 from pointdifformer_ros.registration import Registration
-from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig, register_threads
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
 
@@ -118,8 +119,20 @@ def test_the_pipeline_runs_the_model_beside_the_refinement(frames, registrar, on
 def test_model_threads_must_be_a_positive_integer():
     with pytest.raises(UserError, match="model_threads"):
         PipelineConfig(model_threads=0)
-    with pytest.raises(UserError, match="model_register_threads"):
-        PipelineConfig(model_register_threads=1.5)
+    for bad in (1.5, -1, True):
+        with pytest.raises(UserError, match="model_register_threads"):
+            PipelineConfig(model_register_threads=bad)
+
+
+@pytest.mark.parametrize("configured, device, precision, expected", [
+    (3, "cpu", "float32", 3), (1, "cpu", "float32", 1),
+    (0, "cpu", "float32", 2),  # the model is the slow side: its second core is free while it registers
+    (0, "cpu", "bfloat16", 1), (0, "cuda", "float32", 1)])
+def test_auto_registration_threads_follow_the_side_that_waits(configured, device, precision, expected, monkeypatch):
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    assert register_threads(configured, device, precision) == expected
+    monkeypatch.setattr("os.cpu_count", lambda: 1)
+    assert register_threads(0, "cpu", "float32") == 1
 
 
 class ThreadsSeen:
@@ -197,3 +210,24 @@ def test_model_passes_run_alike_in_the_process_and_move_the_estimate(frames, reg
         np.testing.assert_allclose(a, b, atol=1e-5)
     np.testing.assert_allclose(answers["local", "yaws"][0][1], answers["local", 2], atol=1e-5)
     assert np.abs(answers["local", 2][:3, 3] - answers["local", 1][:3, 3]).max() > 1e-3
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_scans_reach_the_model_process_whole_through_shared_memory_or_the_socket(shared):
+    """A scan written into the channel reads back bit for bit (x, y, z and any further columns, larger
+    scans growing the memory), and reading copies it: the next scan may overwrite the memory."""
+    sender = PointChannel.create() if shared else PointChannel(None)
+    receiver = PointChannel(os.dup(sender.fd) if shared else None)  # the model process's own descriptor
+    rng = np.random.default_rng(3)
+    try:
+        for n, columns, dtype in ((1000, 4, np.float32), (50_000, 3, np.float32), (2000, 3, np.float64)):
+            scan = rng.normal(size=(n, columns)).astype(dtype)
+            got = receiver.read(sender.write(scan))
+            assert got.dtype == np.float32 and got.shape[0] == n
+            assert np.array_equal(got[:, :3], scan[:, :3].astype(np.float32))
+            if shared:
+                sender.write(np.zeros_like(scan, dtype=np.float32))
+                assert np.array_equal(got[:, :3], scan[:, :3].astype(np.float32))
+    finally:
+        receiver.close()
+        sender.close()

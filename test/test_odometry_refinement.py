@@ -263,3 +263,31 @@ def test_recovery_shifts_mend_a_coarse_result_stuck_in_a_wrong_minimum(urban, sh
     else:
         assert chosen is primary
     assert pipeline.stats.recoveries == 1 and pipeline.stats.recovery_ms > 0
+
+
+def test_the_gicp_cloud_built_later_and_on_two_threads_is_the_same(urban):
+    """The pipeline builds a scan's GICP cloud after KISS-ICP's step, on the model's core too when it is
+    free: the covariances (each point's alone) and what the refinement computes from them must not change."""
+    refiner = OdometryPipeline(None, PipelineConfig(initial_guess="velocity")).refiner
+    now = refiner.prepare(urban[3].points, urban[3].time, np.zeros(6))
+    later = refiner.prepare(urban[3].points, urban[3].time, np.zeros(6), complete=False)
+    assert later.cloud is None and later.tree is None
+    assert refiner.complete(later, threads=2) is later and later.cloud is not None
+    assert np.array_equal(np.asarray(now.cloud.covs()), np.asarray(later.cloud.covs()))
+    cloud = later.cloud
+    refiner.complete(later, threads=1)
+    assert later.cloud is cloud  # built once
+    refiner.previous = refiner.prepare(urban[2].points, urban[2].time, np.zeros(6))
+    truth = invert(urban[2].pose) @ urban[3].pose
+    a, b = refiner.coarse(now, truth, "velocity"), refiner.coarse(later, truth, "velocity")
+    assert np.array_equal(a.relative, b.relative) and np.array_equal(a.hessian, b.hessian) and a.fit == b.fit
+
+
+def test_a_scan_whose_cloud_was_not_built_is_completed_where_it_is_needed(urban):
+    refiner = OdometryPipeline(None, PipelineConfig(initial_guess="velocity")).refiner
+    first = refiner.prepare(urban[0].points, urban[0].time, np.zeros(6), complete=False)
+    refiner.accept(first, np.eye(4), None, np.eye(4))
+    assert refiner.previous.cloud is not None  # the next scan's target
+    second = refiner.prepare(urban[1].points, urban[1].time, np.zeros(6), complete=False)
+    found = refiner.linearise(second, Alignment(invert(urban[0].pose) @ urban[1].pose, 0.5, "velocity"))
+    assert second.cloud is not None and found.hessian is not None and found.inliers > 100

@@ -4,10 +4,12 @@ On a 2-core CPU the refinement's C++ parts (kiss-icp, small_gicp) hold the GIL, 
 beside them was slower than running one after the other; a model *process* runs truly in parallel.
 Both executors run the same :func:`model_step`, so their results are the same for the same threads.
 Encodings stay where they were made: the pipeline holds an opaque handle to its previous scan's.
+Scans reach the model process through shared memory (:class:`PointChannel`).
 """
 from __future__ import annotations
 
 import contextlib
+import mmap
 import os
 import socket
 import subprocess
@@ -37,6 +39,17 @@ class ModelOutcome:
     relative: np.ndarray | None
     quality: float
     timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class PendingStep:
+    """A started model step: call it for its outcome (or its ScanError); ``ready()`` says whether that
+    would return without waiting."""
+
+    def __init__(self, result: Callable[[], ModelOutcome], ready: Callable[[], bool] = lambda: True):
+        self._result, self.ready = result, ready
+
+    def __call__(self) -> ModelOutcome:
+        return self._result()
 
 
 @contextlib.contextmanager
@@ -102,14 +115,14 @@ class LocalModel:
         self.registrar = registrar
 
     def start(self, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
-              previous: Any, passes: int = 1) -> Callable[[], ModelOutcome]:
-        """Run the step now; the returned callable gives its outcome (or raises its ScanError)."""
+              previous: Any, passes: int = 1) -> PendingStep:
+        """Run the step now; the returned PendingStep gives its outcome (or raises its ScanError)."""
         try:
             outcome = ModelOutcome(*model_step(self.registrar, points, preprocess, seeds, previous, passes))
         except ScanError as exc:
             error = exc
-            return lambda: _raise(error)
-        return lambda: outcome
+            return PendingStep(lambda: _raise(error))
+        return PendingStep(lambda: outcome)
 
     def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
                    previous: Any, passes: int = 1) -> list[tuple[float, np.ndarray]]:
@@ -121,6 +134,59 @@ class LocalModel:
 
 def _raise(error: Exception) -> Any:
     raise error
+
+
+class PointChannel:
+    """Scans to the model process through shared memory (a memfd both processes map) instead of the
+    socket: a 1.5 MB HDL-64E scan through the socket cost the refinement ~2 ms a scan (measured), more
+    when the model's core was busy. One scan at a time: the model process copies it out before it answers.
+    Where memfd is missing (not Linux) the points go through the socket as before."""
+
+    def __init__(self, fd: int | None):
+        self.fd = fd  # None: through the socket
+        self._map: mmap.mmap | None = None
+
+    @classmethod
+    def create(cls) -> "PointChannel":
+        """The sending side: a new memfd (none where the OS has no memfd)."""
+        return cls(os.memfd_create("pointdifformer-scan") if hasattr(os, "memfd_create") else None)
+
+    def write(self, points: np.ndarray) -> Any:
+        """What to send in place of a scan (N, >= 3): its shape, or float32 x, y, z through the socket.
+        A C-contiguous float32 scan is sent whole (one memcpy; picking x, y, z cost ~1 ms more)."""
+        points = np.asarray(points)
+        if points.ndim != 2 or points.dtype != np.float32 or not points.flags.c_contiguous:
+            points = np.ascontiguousarray(points[:, :3], dtype=np.float32)
+        if self.fd is None:
+            return np.ascontiguousarray(points[:, :3])
+        size = max(points.nbytes, 1)
+        if self._map is None or len(self._map) < size:
+            if self._map is not None:
+                self._map.close()
+            os.ftruncate(self.fd, size + size // 2)  # room to grow: a denser scan need not remap
+            self._map = mmap.mmap(self.fd, size + size // 2)
+        self._map[: points.nbytes] = memoryview(points).cast("B")
+        return tuple(points.shape)
+
+    def read(self, sent: Any) -> np.ndarray:
+        """The points that ``write`` sent as ``sent`` (a copy: the next scan overwrites the memory)."""
+        if isinstance(sent, np.ndarray):
+            return sent
+        size = os.fstat(self.fd).st_size
+        if self._map is None or len(self._map) != size:
+            if self._map is not None:
+                self._map.close()
+            self._map = mmap.mmap(self.fd, size)
+        count = int(np.prod(sent))
+        return np.frombuffer(self._map, dtype=np.float32, count=count).reshape(sent).copy()
+
+    def close(self) -> None:
+        if self._map is not None:
+            self._map.close()
+            self._map = None
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
 
 
 class ModelProcessError(RuntimeError):
@@ -143,25 +209,27 @@ class ModelProcess:
     def __init__(self, path: str, device: str = "cpu", precision: str = "auto", threads: int = 1,
                  register_threads: int = 1):
         ours, theirs = socket.socketpair()
+        self._points = PointChannel.create()
         package_root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
+        shared = [] if self._points.fd is None else [self._points.fd]
         self._process = subprocess.Popen(
             [sys.executable, "-m", "pointdifformer_ros.model.worker", str(theirs.fileno()), str(path), device,
-             precision, str(int(threads)), str(int(register_threads))],
-            pass_fds=[theirs.fileno()], env=env, stdin=subprocess.DEVNULL)
+             precision, str(int(threads)), str(int(register_threads)), str(shared[0] if shared else -1)],
+            pass_fds=[theirs.fileno(), *shared], env=env, stdin=subprocess.DEVNULL)
         theirs.close()
         self._conn = Connection(ours.detach())
         self._pending = False
         self._next = 0
-        self._closer = weakref.finalize(self, _stop, self._process, self._conn)
+        self._closer = weakref.finalize(self, _stop, self._process, self._conn, self._points)
         self._receive()  # the model loaded (or its UserError)
 
     def start(self, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
-              previous: Any, passes: int = 1) -> Callable[[], ModelOutcome]:
+              previous: Any, passes: int = 1) -> PendingStep:
         self._finish_pending()
         self._next += 1
         handle = self._next
-        xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
+        xyz = self._points.write(points)
         self._send(("step", handle, xyz, preprocess, list(seeds), previous, int(passes)))
         self._pending = True
 
@@ -172,12 +240,18 @@ class ModelProcess:
             relative, quality, timings = self._receive()
             return ModelOutcome(handle, relative, quality, timings)
 
-        return result
+        return PendingStep(result, self._ready)
+
+    def _ready(self) -> bool:
+        try:
+            return not self._pending or self._conn.poll()
+        except OSError:  # the process stopped: the result call reports it
+            return True
 
     def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
                    previous: Any, passes: int = 1) -> list[tuple[float, np.ndarray]]:
         self._finish_pending()
-        xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
+        xyz = self._points.write(points)
         self._send(("yaws", xyz, preprocess, seed, list(yaws_deg), previous, int(passes)))
         return self._receive()
 
@@ -208,7 +282,7 @@ class ModelProcess:
         raise {"scan": ScanError, "user": UserError}.get(kind, RuntimeError)(payload)
 
 
-def _stop(process: subprocess.Popen, conn: Connection) -> None:
+def _stop(process: subprocess.Popen, conn: Connection, points: PointChannel) -> None:
     try:
         conn.send(("close",))
     except OSError:
@@ -219,10 +293,11 @@ def _stop(process: subprocess.Popen, conn: Connection) -> None:
     except subprocess.TimeoutExpired:
         process.kill()
         process.wait()
+    points.close()
 
 
 def _serve(conn: Any, path: str, device: str, precision: str, threads: int,
-           register_threads: int) -> None:
+           register_threads: int, points_fd: int = -1) -> None:
     """The model process: load the artifact, then answer requests until "close" or a closed pipe."""
     import torch
 
@@ -238,6 +313,7 @@ def _serve(conn: Any, path: str, device: str, precision: str, threads: int,
         conn.send(("user", f"cannot load model {path}: {type(exc).__name__}: {exc}"))
         return
     conn.send(("ok", None))
+    channel = PointChannel(points_fd if points_fd >= 0 else None)
     encodings: dict[int, list[object]] = {}
     while True:
         try:
@@ -248,14 +324,16 @@ def _serve(conn: Any, path: str, device: str, precision: str, threads: int,
             return
         try:
             if message[0] == "step":
-                _, handle, points, preprocess, seeds, previous, passes = message
+                _, handle, sent, preprocess, seeds, previous, passes = message
+                points = channel.read(sent)
                 encoded, relative, quality, timings = model_step(
                     registrar, points, preprocess, seeds, encodings.get(previous), passes, register_threads)
                 encodings = {k: v for k, v in encodings.items() if k == previous}
                 encodings[handle] = encoded
                 conn.send(("ok", (relative, quality, timings)))
             else:
-                _, points, preprocess, seed, yaws, previous, passes = message
+                _, sent, preprocess, seed, yaws, previous, passes = message
+                points = channel.read(sent)
                 with torch_threads(register_threads):
                     found = yaw_hypotheses(registrar, points, preprocess, seed, yaws, encodings[previous], passes)
                 conn.send(("ok", found))
@@ -271,5 +349,5 @@ if __name__ == "__main__":
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent closes this one
-    _fd, _path, _device, _precision, _threads, _register_threads = sys.argv[1:7]
-    _serve(Connection(int(_fd)), _path, _device, _precision, int(_threads), int(_register_threads))
+    _fd, _path, _device, _precision, _threads, _register_threads, _points_fd = sys.argv[1:8]
+    _serve(Connection(int(_fd)), _path, _device, _precision, int(_threads), int(_register_threads), int(_points_fd))

@@ -14,15 +14,15 @@ random sampling happened to keep, and that part averages out (K times the model'
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import adjoint, invert
-from pointdifformer_ros.model.worker import LocalModel, ModelOutcome, ModelProcess, ModelProcessError
+from pointdifformer_ros.model.worker import LocalModel, ModelProcess, ModelProcessError, PendingStep
 from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, PreparedScan, RefinementConfig
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.registration import Registrar
@@ -70,11 +70,13 @@ class PipelineConfig:
     # false: one after the other in this process
     model_process: bool = True
     model_threads: int = 1  # torch threads of the model process for sampling and encoding (beside the refinement)
-    # torch threads of the model process for the registration and for recovery (fixed: the count changes
-    # torch's float results in the last bit, so it must not follow timing). 1: on a 2-core AVX-512 CPU a
-    # second thread competes with the refinement (pipeline 1.71-1.80x -> 2.04-2.19x KISS-ICP); on a 2-core
-    # AVX2 CPU, where the refinement waits for the model, 1 and 2 were within noise (README, Speed)
-    model_register_threads: int = 1
+    # torch threads of the model process for the registration and for recovery, fixed for a run (the count
+    # changes torch's float results in the last bit, so it must not follow timing). 0: auto
+    # (:func:`register_threads`): 2 where the refinement waits for the model, float32 attention on a CPU
+    # (2-core AVX2 CPU, 512 points: the registration 46 -> 30 ms, the pipeline 136 -> 125 ms a scan), else 1
+    # (with bf16 attention the model finishes first, and a second thread slowed the refinement: 1.71-1.80x ->
+    # 2.04-2.19x KISS-ICP on a 2-core AVX-512 CPU; README, Speed)
+    model_register_threads: int = 0
     # passes of the model per pair: each further one registers the current scan moved by the estimate so
     # far (train_global.yaml's held-out pairs within 1 m / 5 deg: 29.6 % with 1 pass, 44.8 % with 5)
     model_passes: int = 1
@@ -89,7 +91,9 @@ class PipelineConfig:
         if self.refinement == "none" and self.initial_guess == "velocity":
             raise UserError("initial_guess velocity needs refinement map (without it there is no estimate)")
         _check_count("model_threads", self.model_threads)
-        _check_count("model_register_threads", self.model_register_threads)
+        threads = self.model_register_threads
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
+            raise UserError(f"model_register_threads must be an integer >= 0 (0: auto), got {threads!r}")
         _check_count("model_passes", self.model_passes, MAX_PASSES)
         if not all(np.isfinite(self.recovery_yaws_deg)) or any(abs(y) > 180 for y in self.recovery_yaws_deg):
             raise UserError(f"recovery_yaws_deg must be finite degrees in [-180, 180], "
@@ -103,6 +107,14 @@ class PipelineConfig:
     @property
     def uses_model(self) -> bool:
         return self.refinement == "none" or self.initial_guess != "velocity"
+
+
+def register_threads(configured: int, device: str, precision: str) -> int:
+    """The model process's registration threads: ``configured``, or for 0 two where the refinement waits
+    for the model (float32 attention on a CPU with two cores or more), else one."""
+    if configured:
+        return configured
+    return 2 if device == "cpu" and precision == "float32" and (os.cpu_count() or 1) >= 2 else 1
 
 
 def _check_count(name: str, value: object, maximum: int | None = None) -> None:
@@ -170,8 +182,9 @@ class OdometryPipeline:
         from pointdifformer_ros.model.runtime import ModelRegistrar
 
         if self.config.model_process and self.refiner is not None and isinstance(registrar, ModelRegistrar):
+            threads = register_threads(self.config.model_register_threads, registrar.device, registrar.precision)
             return ModelProcess(str(registrar.path), registrar.device, registrar.precision, self.config.model_threads,
-                                self.config.model_register_threads)
+                                threads)
         if isinstance(registrar, ModelRegistrar):
             registrar.load()  # here, at startup: a file that cannot be loaded fails now, not on the first scan
         return LocalModel(registrar)
@@ -216,7 +229,7 @@ class OdometryPipeline:
 
     # ---------------------------------------------------------------- model
 
-    def _start_model(self, points: np.ndarray, first: bool) -> Callable[[], ModelOutcome]:
+    def _start_model(self, points: np.ndarray, first: bool) -> PendingStep:
         assert self._model is not None
         seeds = range(self.config.seed, self.config.seed + self.config.samplings)
         try:
@@ -235,7 +248,7 @@ class OdometryPipeline:
         self._previous = None
         self.stats.model_restarts += 1
 
-    def _model_result(self, pending: Callable[[], ModelOutcome],
+    def _model_result(self, pending: PendingStep,
                       timings: dict[str, float]) -> tuple[object, np.ndarray | None, float]:
         """(encodings handle, relative or None, quality) of a started model step."""
         t0 = time.perf_counter()
@@ -258,16 +271,24 @@ class OdometryPipeline:
         pending = self._start_model(points, first) if self._model is not None else None  # runs beside what follows
         t0 = time.perf_counter()
         timings["model_start"] = (t0 - t_start) * 1e3
-        scan = refiner.prepare(points, times, np.zeros(6) if first else refiner.deskew_velocity)
+        scan = refiner.prepare(points, times, np.zeros(6) if first else refiner.deskew_velocity, complete=False)
         timings["prepare"] = (time.perf_counter() - t0) * 1e3
         prediction = np.eye(4) if first else refiner.predict(float(dt))  # type: ignore[arg-type]
         alignments: list[Alignment] = []
+        step = None
         if not first and cfg.initial_guess != "model":
             # KISS-ICP's own step from the prediction (its prior holds along a degenerate direction,
-            # where GICP would slide), with the GICP normal equations there for the covariance
+            # where GICP would slide)
             step = refiner.fine(scan, Alignment(prediction, 0.0, "velocity"))
-            alignments.append(refiner.linearise(scan, step))
-        timings["velocity"] = (time.perf_counter() - t0) * 1e3 - timings["prepare"]
+        t1 = time.perf_counter()
+        timings["velocity"] = (t1 - t0) * 1e3 - timings["prepare"]
+        # the GICP cloud: on the model's core too once the model is done (the same covariances either way)
+        free = pending is None or pending.ready()
+        refiner.complete(scan, c.covariance_threads if free else None)
+        if step is not None:  # the GICP normal equations at KISS-ICP's step, for the covariance
+            step = refiner.linearise(scan, step)
+            alignments.append(step)
+        timings["gicp"] = (time.perf_counter() - t1) * 1e3  # the cloud, covariances, tree and linearisation
         encoded, model_rel = None, None
         if pending is not None:
             try:
@@ -280,7 +301,6 @@ class OdometryPipeline:
             refiner.accept(scan, np.eye(4), None, np.eye(4))
             return self._commit(stamp, event, encoded, np.eye(4), 1.0, np.zeros((6, 6)), "first", None, dt, timings)
         t1 = time.perf_counter()
-        step = alignments[0] if alignments else None
         if step is not None and step.fit >= c.min_fit and (model_rel is None or c.confirms(model_rel, step.relative)):
             if model_rel is not None:
                 step.candidate = "model+velocity"  # the model confirms the step: one refinement serves both

@@ -5,7 +5,8 @@ deskew, voxel grids) and small_gicp (a wide-basin scan-to-scan GICP step, its He
 Per scan:
 
 1. ``prepare``: deskew with the current velocity over the scan's time span, KISS-ICP's two voxel
-   grids, and a small_gicp cloud with covariances and a k-d tree (the next scan's target);
+   grids; ``complete``: a small_gicp cloud with covariances and a k-d tree (the next scan's target),
+   which KISS-ICP's step does not need, so the pipeline builds it when the model's core is free;
 2. ``fine``: KISS-ICP's scan-to-map alignment from an initial guess, behind its adaptive 3-sigma
    gate, then the fit check; ``linearise``: the GICP normal equations at its result;
 3. ``coarse`` (when the guesses disagree or fit poorly): from one initial guess, scan-to-scan GICP
@@ -63,6 +64,9 @@ class RefinementConfig:
     variance_floor_m: float = 0.02
     variance_floor_rad: float = 0.002
     num_threads: int = 1
+    # threads of small_gicp's covariance estimation when a core is free (the model's has finished): each
+    # point's covariance is computed alone, so the result is the same on any count (tested)
+    covariance_threads: int = 2
 
     def same_basin(self, a: np.ndarray, b: np.ndarray) -> bool:
         """Whether two relative poses are close enough for one refinement to serve both."""
@@ -78,6 +82,9 @@ class RefinementConfig:
         for name in ("coarse_voxel_size", "fit_distance", "same_basin_m", "same_basin_deg", "confirm_m", "confirm_deg"):
             if not getattr(self, name) > 0:
                 raise UserError(f"refinement.{name} must be > 0, got {getattr(self, name)}")
+        if isinstance(self.covariance_threads, bool) or not isinstance(self.covariance_threads, int) \
+                or self.covariance_threads < 1:
+            raise UserError(f"refinement.covariance_threads must be an integer >= 1, got {self.covariance_threads!r}")
         if not self.coarse_gates or not all(g > 0 for g in self.coarse_gates):
             raise UserError(f"refinement.coarse_gates must be positive distances, got {self.coarse_gates}")
         if not 0 <= self.min_fit <= 1:
@@ -91,10 +98,11 @@ class PreparedScan:
     frame: np.ndarray  # deskewed, range-cropped
     map_points: np.ndarray  # KISS-ICP frame_downsample: what goes into the map
     source: np.ndarray  # KISS-ICP source grid: what is aligned to the map
-    cloud: object  # small_gicp.PointCloud with covariances
-    tree: object  # small_gicp.KdTree over cloud
+    cloud_points: np.ndarray  # the GICP cloud's points
     probe: np.ndarray  # subset of cloud points for the fit score
     deskewed: bool = False  # motion-corrected with a nonzero velocity
+    cloud: object = None  # small_gicp.PointCloud with covariances (MapRefiner.complete)
+    tree: object = None  # small_gicp.KdTree over cloud
 
 
 @dataclass
@@ -178,9 +186,10 @@ class MapRefiner:
 
     # ---------------------------------------------------------------- per scan
 
-    def prepare(self, points: np.ndarray, times: np.ndarray | None, velocity: np.ndarray) -> PreparedScan:
-        """Deskew (with ``velocity``, a body twist per second), voxelise and build the GICP cloud of
-        one raw scan (N, 3). Changes no state."""
+    def prepare(self, points: np.ndarray, times: np.ndarray | None, velocity: np.ndarray,
+                complete: bool = True) -> PreparedScan:
+        """Deskew (with ``velocity``, a body twist per second) and voxelise one raw scan (N, 3), and
+        unless ``complete`` is False build its GICP cloud (:meth:`complete`). Changes no state."""
         c = self.config
         points = np.asarray(points, dtype=np.float64)[:, :3]
         finite = np.isfinite(points).all(axis=1)
@@ -197,11 +206,21 @@ class MapRefiner:
         if len(cloud_points) < 3 * c.num_neighbors or len(source) < 10:
             raise ScanError(f"scan has {len(cloud_points)} points after {c.coarse_voxel_size} m voxels "
                             f"in [{c.min_range}, {c.max_range}] m; too few to refine")
-        cloud = self._sg.PointCloud(cloud_points)
-        tree = self._sg.KdTree(cloud, num_threads=c.num_threads)
-        self._sg.estimate_covariances(cloud, tree, num_neighbors=c.num_neighbors, num_threads=c.num_threads)
         probe = cloud_points[:: max(1, len(cloud_points) // 2000)]
-        return PreparedScan(frame, map_points, source, cloud, tree, probe, bool(stamps.size and np.any(velocity)))
+        scan = PreparedScan(frame, map_points, source, cloud_points, probe, bool(stamps.size and np.any(velocity)))
+        return self.complete(scan) if complete else scan
+
+    def complete(self, scan: PreparedScan, threads: int | None = None) -> PreparedScan:
+        """Build ``scan``'s small_gicp cloud, k-d tree and covariances (once; covariances on ``threads``,
+        default ``num_threads``: the same result on any count). Returns ``scan``."""
+        if scan.cloud is None:
+            c = self.config
+            cloud = self._sg.PointCloud(scan.cloud_points)
+            tree = self._sg.KdTree(cloud, num_threads=c.num_threads)
+            self._sg.estimate_covariances(cloud, tree, num_neighbors=c.num_neighbors,
+                                          num_threads=threads or c.num_threads)
+            scan.cloud, scan.tree = cloud, tree
+        return scan
 
     def predict(self, dt: float) -> np.ndarray:
         """Constant-velocity prediction of the relative motion over ``dt`` seconds."""
@@ -213,6 +232,7 @@ class MapRefiner:
         ``gates`` (default ``coarse_gates``)."""
         c = self.config
         assert self.previous is not None
+        self.complete(scan)
         start = nearest_rotation(guess)
         for gate in gates or c.coarse_gates:  # coarse to fine: the first gate admits the guess's error
             result = self._sg.align(self.previous.cloud, scan.cloud, self.previous.tree, init_T_target_source=start,
@@ -240,6 +260,7 @@ class MapRefiner:
         """``alignment`` with the GICP normal equations at its pose (one linearisation; the pose stays)."""
         c = self.config
         assert self.previous is not None
+        self.complete(scan)
         result = self._sg.align(self.previous.cloud, scan.cloud, self.previous.tree,
                                 init_T_target_source=nearest_rotation(alignment.relative), registration_type="GICP",
                                 max_correspondence_distance=c.coarse_gates[-1], max_iterations=1,
@@ -311,7 +332,7 @@ class MapRefiner:
                 self.deskew_velocity = self.velocity if smooth else np.zeros(6)
         self.pose = nearest_rotation(new_pose)
         self.map.update(scan.map_points, self.pose)
-        self.previous = scan
+        self.previous = self.complete(scan)
 
     def restart_map(self, scan: PreparedScan, relative: np.ndarray) -> None:
         """No candidate fit: keep the pose continuous (REP-105) but rebuild the map from this scan."""
@@ -321,4 +342,4 @@ class MapRefiner:
         self.velocity = np.zeros(6)
         self.deskew_velocity = np.zeros(6)
         self.map.update(scan.map_points, self.pose)
-        self.previous = scan
+        self.previous = self.complete(scan)
