@@ -10,9 +10,10 @@ import torch
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.model.runtime import load_registrar
-from pointdifformer_ros.model.worker import LocalModel, ModelProcess, PointChannel, model_step, torch_threads
+from pointdifformer_ros.model.worker import (LocalModel, ModelProcess, PointChannel, model_step, register_threads,
+                                             torch_threads)
 from pointdifformer_ros.registration import Registration
-from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig, register_threads
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
 

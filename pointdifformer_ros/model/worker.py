@@ -108,6 +108,17 @@ def yaw_hypotheses(registrar: Registrar, points: np.ndarray, preprocess: Preproc
     return out
 
 
+def register_threads(configured: int, device: str, precision: str) -> int:
+    """The model process's registration threads: ``configured``, or for 0 two where the refinement waits
+    for the model (float32 attention on a CPU with two cores or more), else one. On a 2-core AVX2 CPU at 512
+    points two took the registration from 46 to 30 ms and the pipeline from 136 to 125 ms a scan; with bf16
+    attention the model finishes first, and a second thread slowed the refinement (1.71-1.80x -> 2.04-2.19x
+    KISS-ICP on a 2-core AVX-512 CPU; README, Speed)."""
+    if configured:
+        return configured
+    return 2 if device == "cpu" and precision == "float32" and (os.cpu_count() or 1) >= 2 else 1
+
+
 class LocalModel:
     """The model step in this process: the handle is the encodings themselves."""
 

@@ -14,7 +14,6 @@ random sampling happened to keep, and that part averages out (K times the model'
 from __future__ import annotations
 
 import logging
-import os
 import time
 from dataclasses import dataclass, field
 
@@ -22,7 +21,7 @@ import numpy as np
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import adjoint, invert
-from pointdifformer_ros.model.worker import LocalModel, ModelProcess, ModelProcessError, PendingStep
+from pointdifformer_ros.model.worker import LocalModel, ModelProcess, ModelProcessError, PendingStep, register_threads
 from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, PreparedScan, RefinementConfig
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.registration import Registrar
@@ -70,12 +69,8 @@ class PipelineConfig:
     # false: one after the other in this process
     model_process: bool = True
     model_threads: int = 1  # torch threads of the model process for sampling and encoding (beside the refinement)
-    # torch threads of the model process for the registration and for recovery, fixed for a run (the count
-    # changes torch's float results in the last bit, so it must not follow timing). 0: auto
-    # (:func:`register_threads`): 2 where the refinement waits for the model, float32 attention on a CPU
-    # (2-core AVX2 CPU, 512 points: the registration 46 -> 30 ms, the pipeline 136 -> 125 ms a scan), else 1
-    # (with bf16 attention the model finishes first, and a second thread slowed the refinement: 1.71-1.80x ->
-    # 2.04-2.19x KISS-ICP on a 2-core AVX-512 CPU; README, Speed)
+    # torch threads of the model process for the registration and recovery, fixed for a run (the count moves
+    # torch's results in the last bit: it must not follow timing); 0: auto (worker.register_threads; README, Speed)
     model_register_threads: int = 0
     # passes of the model per pair: each further one registers the current scan moved by the estimate so
     # far (train_global.yaml's held-out pairs within 1 m / 5 deg: 29.6 % with 1 pass, 44.8 % with 5)
@@ -107,14 +102,6 @@ class PipelineConfig:
     @property
     def uses_model(self) -> bool:
         return self.refinement == "none" or self.initial_guess != "velocity"
-
-
-def register_threads(configured: int, device: str, precision: str) -> int:
-    """The model process's registration threads: ``configured``, or for 0 two where the refinement waits
-    for the model (float32 attention on a CPU with two cores or more), else one."""
-    if configured:
-        return configured
-    return 2 if device == "cpu" and precision == "float32" and (os.cpu_count() or 1) >= 2 else 1
 
 
 def _check_count(name: str, value: object, maximum: int | None = None) -> None:
