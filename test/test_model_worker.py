@@ -125,15 +125,17 @@ def test_model_threads_must_be_a_positive_integer():
             PipelineConfig(model_register_threads=bad)
 
 
-@pytest.mark.parametrize("configured, device, precision, expected", [
-    (3, "cpu", "float32", 3), (1, "cpu", "float32", 1),
-    (0, "cpu", "float32", 2),  # the model is the slow side: its second core is free while it registers
-    (0, "cpu", "bfloat16", 1), (0, "cuda", "float32", 1)])
-def test_auto_registration_threads_follow_the_side_that_waits(configured, device, precision, expected, monkeypatch):
+@pytest.mark.parametrize("configured, device, precision, points, expected", [
+    (3, "cpu", "float32", 512, 3), (1, "cpu", "float32", 512, 1),
+    (0, "cpu", "float32", 512, 2),  # the model is the slow side: its second core is free while it registers
+    (0, "cpu", "float32", 256, 1),  # the model finishes first: a second thread would slow the refinement
+    (0, "cpu", "bfloat16", 512, 1), (0, "cuda", "float32", 512, 1)])
+def test_auto_registration_threads_follow_the_side_that_waits(configured, device, precision, points, expected,
+                                                              monkeypatch):
     monkeypatch.setattr("os.cpu_count", lambda: 2)
-    assert register_threads(configured, device, precision) == expected
+    assert register_threads(configured, device, precision, points) == expected
     monkeypatch.setattr("os.cpu_count", lambda: 1)
-    assert register_threads(0, "cpu", "float32") == 1
+    assert register_threads(0, "cpu", "float32", 512) == 1
 
 
 class ThreadsSeen:

@@ -108,15 +108,22 @@ def yaw_hypotheses(registrar: Registrar, points: np.ndarray, preprocess: Preproc
     return out
 
 
-def register_threads(configured: int, device: str, precision: str) -> int:
+# from this many points up the model's chain outlasts the refinement's on a float32 CPU (AVX2, 2 cores: ~118
+# against ~80 ms at 512 points; at 256, ~70 ms, it finishes first and a second thread slowed the pipeline)
+SLOW_MODEL_POINTS = 512
+
+
+def register_threads(configured: int, device: str, precision: str, num_points: int) -> int:
     """The model process's registration threads: ``configured``, or for 0 two where the refinement waits
-    for the model (float32 attention on a CPU with two cores or more), else one. On a 2-core AVX2 CPU at 512
-    points two took the registration from 46 to 30 ms and the pipeline from 136 to 125 ms a scan; with bf16
-    attention the model finishes first, and a second thread slowed the refinement (1.71-1.80x -> 2.04-2.19x
-    KISS-ICP on a 2-core AVX-512 CPU; README, Speed)."""
+    for the model (float32 attention on a CPU with two cores or more, at least SLOW_MODEL_POINTS points),
+    else one. Measured on a 2-core AVX2 CPU (scripts/pipeline_rounds.py; README, Speed): at 512 points two
+    took the registration from 45-48 to 30 ms and the pipeline from ~138 to ~125 ms a scan; at 256 points
+    two made it 100-103 ms against 86-91 with one; with bf16 attention on a 2-core AVX-512 CPU two slowed
+    it too (1.71-1.80x -> 2.04-2.19x KISS-ICP)."""
     if configured:
         return configured
-    return 2 if device == "cpu" and precision == "float32" and (os.cpu_count() or 1) >= 2 else 1
+    slow = device == "cpu" and precision == "float32" and num_points >= SLOW_MODEL_POINTS
+    return 2 if slow and (os.cpu_count() or 1) >= 2 else 1
 
 
 class LocalModel:

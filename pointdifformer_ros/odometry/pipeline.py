@@ -169,7 +169,8 @@ class OdometryPipeline:
         from pointdifformer_ros.model.runtime import ModelRegistrar
 
         if self.config.model_process and self.refiner is not None and isinstance(registrar, ModelRegistrar):
-            threads = register_threads(self.config.model_register_threads, registrar.device, registrar.precision)
+            threads = register_threads(self.config.model_register_threads, registrar.device, registrar.precision,
+                                       registrar.num_points)
             return ModelProcess(str(registrar.path), registrar.device, registrar.precision, self.config.model_threads,
                                 threads)
         if isinstance(registrar, ModelRegistrar):
@@ -264,8 +265,7 @@ class OdometryPipeline:
         alignments: list[Alignment] = []
         step = None
         if not first and cfg.initial_guess != "model":
-            # KISS-ICP's own step from the prediction (its prior holds along a degenerate direction,
-            # where GICP would slide)
+            # KISS-ICP's own step from the prediction (its prior holds along a degenerate direction)
             step = refiner.fine(scan, Alignment(prediction, 0.0, "velocity"))
         t1 = time.perf_counter()
         timings["velocity"] = (t1 - t0) * 1e3 - timings["prepare"]

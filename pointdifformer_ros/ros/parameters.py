@@ -76,7 +76,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("model_threads", _PIPE.model_threads, "torch threads of the model process for sampling and "
               "encoding, beside the refinement", int_range=(1, 256)),
     ParamSpec("model_register_threads", _PIPE.model_register_threads, "torch threads of the model process for "
-              "the registration and for recovery; 0: auto (2 with float32 attention on a CPU, else 1)",
+              "the registration and for recovery; 0: auto (2 with float32 attention on a CPU at >= 512 points, else 1)",
               int_range=(0, 256)),
     ParamSpec("model_passes", _PIPE.model_passes, "model passes per pair, each registering the scan moved by "
               "the estimate so far (cost x passes)", int_range=(1, MAX_PASSES)),
