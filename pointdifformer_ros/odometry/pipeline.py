@@ -86,9 +86,7 @@ class PipelineConfig:
         if self.refinement == "none" and self.initial_guess == "velocity":
             raise UserError("initial_guess velocity needs refinement map (without it there is no estimate)")
         _check_count("model_threads", self.model_threads)
-        threads = self.model_register_threads
-        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
-            raise UserError(f"model_register_threads must be an integer >= 0 (0: auto), got {threads!r}")
+        _check_count("model_register_threads (0: auto)", self.model_register_threads, minimum=0)
         _check_count("model_passes", self.model_passes, MAX_PASSES)
         if not all(np.isfinite(self.recovery_yaws_deg)) or any(abs(y) > 180 for y in self.recovery_yaws_deg):
             raise UserError(f"recovery_yaws_deg must be finite degrees in [-180, 180], "
@@ -104,10 +102,11 @@ class PipelineConfig:
         return self.refinement == "none" or self.initial_guess != "velocity"
 
 
-def _check_count(name: str, value: object, maximum: int | None = None) -> None:
-    """A one-line UserError unless value is an integer >= 1 (and <= maximum)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1 or (maximum is not None and value > maximum):
-        bounds = f"in [1, {maximum}]" if maximum is not None else ">= 1"
+def _check_count(name: str, value: object, maximum: int | None = None, minimum: int = 1) -> None:
+    """A one-line UserError unless value is an integer >= minimum (and <= maximum)."""
+    out_of_range = value < minimum or (maximum is not None and value > maximum) if isinstance(value, int) else True
+    if isinstance(value, bool) or out_of_range:
+        bounds = f"in [{minimum}, {maximum}]" if maximum is not None else f">= {minimum}"
         raise UserError(f"{name} must be an integer {bounds}, got {value!r}")
 
 
