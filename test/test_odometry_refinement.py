@@ -291,3 +291,27 @@ def test_a_scan_whose_cloud_was_not_built_is_completed_where_it_is_needed(urban)
     second = refiner.prepare(urban[1].points, urban[1].time, np.zeros(6), complete=False)
     found = refiner.linearise(second, Alignment(invert(urban[0].pose) @ urban[1].pose, 0.5, "velocity"))
     assert second.cloud is not None and found.hessian is not None and found.inliers > 100
+
+
+@pytest.mark.parametrize("sweep_start", [-0.1, -0.05, 0.0])  # the driver stamps the sweep's end, middle, start
+def test_the_deskewed_scan_lies_in_the_frame_of_its_header_stamp(sweep_start):
+    """Per-point times are relative to the header stamp, and the pose published with that stamp is the
+    pose at it: deskewing must bring every point to the stamp's frame, wherever in the sweep it falls
+    (kiss-icp's own deskew goes to the sweep's last point: up to 1.4 m off here for a mid-sweep stamp)."""
+    from scipy.spatial import cKDTree
+
+    from pointdifformer_ros.geometry import se3_exp
+    from pointdifformer_ros.odometry.refinement import MapRefiner
+
+    rng = np.random.default_rng(7)
+    direction = rng.normal(size=(20_000, 3))
+    world = direction / np.linalg.norm(direction, axis=1, keepdims=True) * rng.uniform(5.0, 50.0, (20_000, 1))
+    times = sweep_start + np.sort(rng.uniform(0.0, 0.1, 20_000))
+    velocity = np.array([8.0, 0.5, 0.1, 0.02, 0.01, 0.4])  # body twist per second (v, w)
+    observed = np.stack([transform_points(invert(se3_exp(velocity * t)), w[None])[0] for t, w in zip(times, world)])
+    scan = MapRefiner().prepare(observed, times, velocity)
+    assert scan.deskewed
+    distance, _ = cKDTree(world).query(scan.frame)
+    assert len(scan.frame) > 19_000 and distance.max() < 1e-6
+    raw, _ = cKDTree(world).query(observed)
+    assert np.median(raw) > 0.05  # the sweep's motion was there to undo

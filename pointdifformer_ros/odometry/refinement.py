@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.geometry import adjoint, invert, nearest_rotation, se3_exp, se3_log
+from pointdifformer_ros.geometry import adjoint, invert, nearest_rotation, se3_exp, se3_log, transform_points
 from pointdifformer_ros.optional import require
 
 
@@ -197,6 +197,11 @@ class MapRefiner:
         stamps = sweep_times(times, finite) if c.deskew else np.zeros(0)
         motion = se3_exp(velocity * float(np.ptp(stamps))) if stamps.size else np.eye(4)
         frame = self._preprocessor.preprocess(points, stamps, motion)
+        if stamps.size and np.any(velocity):
+            # kiss-icp deskews to the sweep's last point; the times are relative to the header stamp,
+            # so this moves the scan to the stamp's frame: the pose published with a stamp is the
+            # pose at that stamp, whether the driver stamps the sweep's start, middle or end
+            frame = transform_points(se3_exp(velocity * float(stamps.max())), frame)
         voxel = self._kiss.mapping.voxel_size
         map_points = self._voxel_down_sample(frame, voxel * 0.5)
         source = self._voxel_down_sample(map_points, voxel * 1.5)

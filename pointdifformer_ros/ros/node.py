@@ -7,13 +7,15 @@ Subscribes ``points`` (sensor_msgs/PointCloud2; remap it). The callback only enq
 message; a worker thread converts, registers and publishes, stamped with the cloud's stamp:
 
 - ``~/odometry`` (nav_msgs/Odometry): pose of ``base_frame`` in ``odom_frame`` (``base_frame`` at
-  the first scan of the chain), pose covariance in ROS order (x, y, z, rx, ry, rz) from the
-  registration quality (or a constant), twist in ``base_frame`` from the motion since the
+  the first scan of the chain), pose covariance in ROS order (x, y, z, rx, ry, rz) accumulated along
+  the chain from the per-pair covariances (``covariance_mode: estimate``; ``quality`` / ``constant``:
+  the per-pair diagonal of the model-alone mode), twist in ``base_frame`` from the motion since the
   previous scan (SE(3) log / dt). The first scan of a chain publishes identity, zero twist and a
   1e6 twist variance ("unknown").
 - ``~/relative_pose`` (geometry_msgs/PoseWithCovarianceStamped): the current scan's base pose in
-  the previous scan's base frame. Its ``frame_id`` is ``base_frame``, meaning that frame at the
-  previous scan's time (a moving frame has no other name).
+  the previous scan's base frame, with the per-pair covariance (the refinement's GICP Hessian and
+  residuals, inflated where the guesses disagree). Its ``frame_id`` is ``base_frame``, meaning that
+  frame at the previous scan's time (a moving frame has no other name).
 - ``~/path`` (nav_msgs/Path, the last ``path_length`` poses), TF ``odom_frame -> base_frame``
   (or ``base_frame -> odom_frame`` with ``invert_tf``) when tf2_ros is importable.
 - ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, where the aggregator and rqt_robot_monitor

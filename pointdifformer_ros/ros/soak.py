@@ -4,14 +4,18 @@ A simulated sequence is looped (stamps keep rising at the sensor period; at each
 back to its start, which the odometry meets as a knock) into the node's subscription callback, with
 the node spinning its timers (diagnostics) as it does live. It passes when the resident memory after
 warm-up stays within ``--max-growth`` and every received scan is accounted for: published, skipped
-or dropped by the queue (and so counted). A benchmark, not a CI test.
+or dropped by the queue (and so counted). The model's own process (``model_process``, the default with
+a model) is sampled too, and held to the same limit: a leak there would not show in the node's memory.
+A benchmark, not a CI test.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -34,13 +38,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sample-every", type=int, default=100, help="scans between RSS samples")
 
 
-def resident_mb() -> float:
-    """Current (not peak) resident set size of this process, MB."""
-    with open("/proc/self/status") as status:
-        for line in status:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    raise UserError("cannot read the resident memory (/proc/self/status has no VmRSS)")
+def resident_mb(pid: int | str = "self") -> float:
+    """Current (not peak) resident set size of a process (default: this one), MB."""
+    path = f"/proc/{pid}/status"
+    try:
+        with open(path) as status:
+            for line in status:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError as exc:
+        raise UserError(f"cannot read the resident memory ({path}: {exc.strerror})") from None
+    raise UserError(f"cannot read the resident memory ({path} has no VmRSS)")
+
+
+def children_mb(parent: int | None = None, proc: Path = Path("/proc")) -> float:
+    """Summed resident memory (MB) of the live child processes of ``parent`` (default: this process),
+    e.g. the model process; 0 when there are none."""
+    parent = os.getpid() if parent is None else parent
+    total = 0.0
+    for entry in proc.iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = dict(line.split(":", 1) for line in (entry / "status").read_text().splitlines() if ":" in line)
+        except OSError:  # it ended meanwhile
+            continue
+        if int(fields.get("PPid", "0")) == parent and "VmRSS" in fields:  # a zombie has no VmRSS
+            total += int(fields["VmRSS"].split()[0]) / 1024.0
+    return total
 
 
 def _clouds(args: argparse.Namespace) -> list[tuple[dict[str, np.ndarray], float]]:
@@ -83,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
-    samples: list[tuple[int, float]] = []
+    samples: list[tuple[int, float, float]] = []
     started = time.perf_counter()
     try:
         for i in range(args.scans):
@@ -98,8 +123,9 @@ def run(args: argparse.Namespace) -> int:
                     time.sleep(0.001)
             node._on_cloud(msg)  # the subscription callback
             if i % args.sample_every == 0:
-                samples.append((i, resident_mb()))
-                print(f"scan {i:6d}: RSS {samples[-1][1]:7.1f} MB", file=sys.stderr, flush=True)
+                samples.append((i, resident_mb(), children_mb()))
+                print(f"scan {i:6d}: RSS {samples[-1][1]:7.1f} MB, model process {samples[-1][2]:7.1f} MB",
+                      file=sys.stderr, flush=True)
         while len(node._queue):
             time.sleep(0.01)
         time.sleep(0.5)  # the scan in hand
@@ -113,17 +139,24 @@ def run(args: argparse.Namespace) -> int:
     return _report(args, samples, status, time.perf_counter() - started)
 
 
-def _report(args: argparse.Namespace, samples: list[tuple[int, float]], status: dict[str, str],
+def _growth(values: list[float]) -> tuple[float, float, float, float]:
+    """(after warm-up, peak, last, growth %) of RSS samples; growth 0 for a process that never ran."""
+    base, peak, last = values[0], max(values), values[-1]
+    return base, peak, last, 100.0 * (peak - base) / base if base > 0 else 0.0
+
+
+def _report(args: argparse.Namespace, samples: list[tuple[int, float, float]], status: dict[str, str],
             seconds: float) -> int:
-    warm = [mb for i, mb in samples if i >= args.scans // 10]
-    base, peak, last = warm[0], max(warm), warm[-1]
-    growth = 100.0 * (peak - base) / base
+    warm = [s for s in samples if s[0] >= args.scans // 10]
+    base, peak, last, growth = _growth([s[1] for s in warm])
+    model_base, model_peak, model_last, model_growth = _growth([s[2] for s in warm])
     received, published = int(status["scans_received"]), int(status["scans_published"])
     dropped, skipped = int(status["scans_dropped"]), int(status["scans_skipped"])
     accounted = published + dropped + skipped == received == args.scans
     print(f"soak: {args.scans} scans in {seconds:.0f} s ({args.scans / seconds:.1f} Hz); RSS after warm-up "
           f"{base:.1f} MB, peak {peak:.1f} MB, last {last:.1f} MB: growth {growth:.2f} % "
-          f"(limit {args.max_growth} %); received {received}, published {published}, dropped {dropped} "
+          f"(limit {args.max_growth} %); model process {model_base:.1f} MB, peak {model_peak:.1f} MB, last "
+          f"{model_last:.1f} MB: growth {model_growth:.2f} %; received {received}, published {published}, dropped {dropped} "
           f"(queue), skipped {skipped}; map restarts {status.get('map_restarts')}, recoveries "
           f"{status.get('recoveries')}; {'all accounted for' if accounted else 'SCANS UNACCOUNTED FOR'}")
-    return 0 if accounted and growth <= args.max_growth else 1
+    return 0 if accounted and max(growth, model_growth) <= args.max_growth else 1
