@@ -4,9 +4,10 @@ Built from kiss-icp's own components (voxel hash map, ``align_points_to_map``, a
 deskew, voxel grids) and small_gicp (a wide-basin scan-to-scan GICP step, its Hessian, a k-d tree).
 Per scan:
 
-1. ``prepare``: deskew with the current velocity over the scan's time span, KISS-ICP's two voxel
-   grids; ``complete``: a small_gicp cloud with covariances and a k-d tree (the next scan's target),
-   which KISS-ICP's step does not need, so the pipeline builds it when the model's core is free;
+1. ``prepare``: deskew with the current velocity over the scan's time span (to the header stamp's
+   time), KISS-ICP's two voxel grids; ``complete``: a small_gicp cloud with covariances and a k-d
+   tree (the next scan's target), which KISS-ICP's step does not need, so the pipeline builds it
+   when the model's core is free;
 2. ``fine``: KISS-ICP's scan-to-map alignment from an initial guess, behind its adaptive 3-sigma
    gate, then the fit check; ``linearise``: the GICP normal equations at its result;
 3. ``coarse`` (when the guesses disagree or fit poorly): from one initial guess, scan-to-scan GICP
