@@ -12,7 +12,6 @@ the README's Speed section):
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -80,9 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"pipeline {p:.1f} ms, KISS-ICP {k:.1f} ms per scan (medians of {len(result['pipeline_ms'])}): "
           f"{p / k:.2f}x; stages (ms): {stages}")
     if args.out is not None:
-        tmp = args.out.with_name(args.out.name + ".tmp")
-        tmp.write_text(json.dumps(result, indent=1))
-        tmp.replace(args.out)
+        from pointdifformer_ros.atomic import atomic_write_json
+
+        atomic_write_json(args.out, result)
     return 0
 
 
