@@ -95,7 +95,8 @@ def test_the_model_rescues_a_knock_that_the_motion_prior_cannot(urban, model, ya
     frames = urban[:9]
     knocks = {8: make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))}
     alone, truths = _run(OdometryPipeline(None, PipelineConfig(initial_guess="velocity")), frames, knocks)
-    assert alone[8].candidate == "fallback" and _errors(alone[8].relative, truths[8])[1] > yaw - 1
+    # not rescued: the map is rebuilt and the pose goes on from the best refined guess, degrees off
+    assert alone[8].candidate == "fallback" and _errors(alone[8].relative, truths[8])[1] > 5.0
     pipeline = OdometryPipeline(model, PipelineConfig(model_passes=passes))
     try:
         both, _ = _run(pipeline, frames, knocks)
@@ -164,6 +165,51 @@ def test_no_fitting_guess_rebuilds_the_map_and_keeps_the_pose_continuous(urban, 
     assert result.covariance[0, 0] >= 1.0  # a weak constraint
     follow = pipeline.process(urban[5].stamp, corridor[1].points, corridor[1].time)
     assert follow.event is None and follow.candidate == "velocity"  # the rebuilt map serves the next scan
+
+
+def _low_overlap(pipeline, scale):
+    """Every fit of the next scans scaled by ``scale``: a right alignment overlapping less, as after a long gap."""
+    fit = pipeline.refiner.fit
+    pipeline.refiner.fit = lambda scan, relative: scale * fit(scan, relative)
+
+
+def test_with_nothing_over_the_gate_the_best_refined_guess_continues_the_pose(urban):
+    """A live run's 2.1 s gap: the velocity guess refined to 0.18 m but fitted 0.27 < min_fit, and the
+    pose went on from the model's estimate, 10 m off. Here the scan is moved 0.8 m (the prediction is
+    0.9 m off) and every fit halved: the map is rebuilt, the pose goes on from the refined guess."""
+    pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", recovery_yaws_deg=()))
+    for f in urban[:4]:
+        pipeline.process(f.stamp, f.points, f.time)
+    moved = make_pose(np.eye(3), [0.8, 0.0, 0.0])
+    truth = invert(urban[3].pose) @ urban[8].pose @ moved
+    prediction = pipeline.refiner.predict(urban[8].stamp - urban[3].stamp)
+    _low_overlap(pipeline, 0.5)
+    result = pipeline.process(urban[8].stamp, transform_points(invert(moved), urban[8].points), urban[8].time)
+    assert result.candidate == "fallback" and pipeline.stats.map_restarts == 1 and "refined velocity" in result.event
+    assert _errors(prediction, truth)[0] > 0.5
+    translation, rotation = _errors(result.relative, truth)
+    assert translation < 0.1 and rotation < 0.5 and result.covariance[0, 0] >= 1.0
+
+
+def test_guesses_that_agree_need_no_yaw_hypotheses(urban, model):
+    """The scan moved 2.2 m: KISS-ICP's step from the prediction (2.3 m off) and the model (~1 m off)
+    disagree, so both guesses are refined; both land on the pose, which fits under recovery_fit (fits
+    scaled by 0.65). Two guesses, one without a motion prior, agree: the yaw hypotheses (2-3 s live) do
+    not run."""
+    pipeline = OdometryPipeline(model, PipelineConfig())
+    try:
+        for f in urban[:4]:
+            pipeline.process(f.stamp, f.points, f.time)
+        moved = make_pose(np.eye(3), [2.2, 0.0, 0.0])
+        truth = invert(urban[3].pose) @ urban[8].pose @ moved
+        _low_overlap(pipeline, 0.65)
+        result = pipeline.process(urban[8].stamp, transform_points(invert(moved), urban[8].points), urban[8].time)
+    finally:
+        pipeline.close()
+    assert result.candidate in ("velocity", "model") and 0.3 <= result.quality < 0.4
+    assert pipeline.stats.recoveries == 0
+    translation, rotation = _errors(result.relative, truth)
+    assert translation < 0.3 and rotation < 1.0
 
 
 def test_kept_frames_and_knocks_are_seeded():

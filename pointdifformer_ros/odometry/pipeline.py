@@ -300,20 +300,27 @@ class OdometryPipeline:
                 raise ScanError("no initial guess (the model gave no valid registration); scan skipped, chain kept")
             best = _best(alignments, c.tie)
             if (best.fit < cfg.recovery_fit and cfg.recovery_yaws_deg and self._model is not None
-                    and self._previous is not None):
+                    and self._previous is not None and not _guesses_agree(alignments, best, c)):
                 best = self._recover(scan, points, alignments, best)
             fine = None
         timings["coarse"] = (time.perf_counter() - t1) * 1e3  # the guesses refined coarse (and recovery)
         t2 = time.perf_counter()
         if best.fit < c.min_fit:
-            fallback = model_rel if model_rel is not None else prediction
+            # the best-fitting refined guess, as above, though under the gate: after a long gap a right
+            # alignment overlaps less (a 2.1 s gap of a live run: the velocity guess refined 0.18 m off at
+            # fit 0.27, the model's 10 m off). A mirror pick is no pick: the model's estimate, else the prediction
+            if best.candidate != "mirror":
+                fallback, source = best.relative, f"refined {best.candidate.split(':')[0]} guess"
+            elif model_rel is not None:
+                fallback, source = model_rel, "model estimate"
+            else:
+                fallback, source = prediction, "velocity estimate"
             refiner.restart_map(scan, fallback)
             self.stats.map_restarts += 1
             cov = np.diag([1.0] * 3 + [0.1] * 3)  # nothing fitted: a weak constraint, not a confident one
             why = ("mirror solutions fit alike" if best.candidate == "mirror"
                    else f"best fit {best.fit:.2f} < min_fit {c.min_fit}")
-            reason = (f"no initial guess fits ({why}); map rebuilt from "
-                      f"this scan, pose continued from the {'model' if model_rel is not None else 'velocity'} estimate")
+            reason = f"no initial guess fits ({why}); map rebuilt from this scan, pose continued from the {source}"
             return self._commit(stamp, reason, encoded, fallback, best.fit, cov, "fallback", model_rel, dt, timings)
         if fine is None:
             fine = best if best is step else refiner.fine(scan, best)
@@ -426,6 +433,18 @@ def mirror_twin(alignments: list[Alignment], best: Alignment, ambiguity: float) 
         if other.fit >= best.fit - ambiguity and abs((turn + 180.0) % 360.0 - 180.0) > 90.0:
             return other
     return None
+
+
+def _guesses_agree(alignments: list[Alignment], best: Alignment, config: RefinementConfig) -> bool:
+    """Whether the velocity guess and the model's guess, refined, lie in one basin and ``best`` fits
+    (>= min_fit): two guesses, one with no motion prior, found the same pose, so the yaw hypotheses are
+    not needed. A long gap lowers a right fit (live, 0.8 s at 5 m/s: 0.36 for a pose 0.12 m off); the
+    recovery's 2-3 s there made the next gap longer still."""
+    if best.fit < config.min_fit:
+        return False
+    # the coarse results (KISS-ICP's step, listed first under "velocity", is overwritten)
+    refined = {a.candidate: a.relative for a in alignments if a.candidate in ("velocity", "model")}
+    return len(refined) == 2 and config.same_basin(refined["velocity"], refined["model"])
 
 
 def _best(alignments: list[Alignment], tie: float) -> Alignment:
