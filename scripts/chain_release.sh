@@ -6,7 +6,7 @@
 #
 #   OMP_NUM_THREADS=2 scripts/chain_release.sh pointdifformer_ros/models/pointdifformer.pt2 runs/chain   # ~2 h on 2 cores
 #
-# Validation runs once per run, at its last step, with one model pass (five: --val-passes 5 in FAST);
+# Validation runs once per run, at its last step, with one model pass (five: --val-passes 5 in TAIL);
 # it does not touch the training stream, so the weights do not depend on it.
 set -euo pipefail
 if [ $# -ne 2 ] || [ ! -f "$1" ]; then
@@ -16,27 +16,8 @@ fi
 INIT=$(realpath "$1")
 OUT=$(realpath -m "$2")
 cd "$(dirname "$0")/.."
-P=.venv/bin/pointdifformer
-CFG=config/train_global_hdl64.yaml
-SMALL=(--val-passes 5 --threads 2 --no-progress --set 'data.gaps=[1,2]'
-  --set 'data.motion={ratio: 1.0, max_translation: 2.0, z: 0.2, yaw_deg: 5.0, roll_pitch_deg: 2.0, forward_prob: 0.0, forward_cone_deg: 30.0}'
-  --set data.reverse_prob=0.5 --set data.pair_yaw_prob=0.5 --set data.src_offset_prob=0.5
-  --set train.checkpoint_every=250 --set data.cache_workers=2)
-FAST=(--val-passes 1 --cache "$OUT/cache")
-YAW='data.single_scan={ratio: 0.5, translation: [1.0, 2.0, 0.5], roll_deg: [0.0, 5.0], pitch_deg: [0.0, 5.0], yaw_deg: [0.0, 45.0]}'
-NOMOTION='data.motion={ratio: 0.0, max_translation: 2.0, z: 0.2, yaw_deg: 5.0, roll_pitch_deg: 2.0, forward_prob: 0.0, forward_cone_deg: 30.0}'
-WIDE=(--set "$YAW" --set 'data.gaps=[1,2,3,5,8]' --set data.src_offset_yaw_deg=20.0 --set "$NOMOTION")
-# stage RUN FROM ARGS...: train OUT/RUN from FROM (a .pt2 or a run's name) unless it has finished
-stage() {
-  local run=$1 from=$2
-  shift 2
-  [ -f "$OUT/$run/summary.json" ] && return 0
-  [ -f "$from" ] || from="$OUT/$from/checkpoints/last.pt"
-  local start=(--init "$from")
-  [ -f "$OUT/$run/checkpoints/last.pt" ] && start=(--resume "$OUT/$run/checkpoints/last.pt")
-  "$P" train --config $CFG --out "$OUT/$run" "${start[@]}" "${SMALL[@]}" "$@" "${FAST[@]}"
-}
-NARROW=(--set "${YAW/ratio: 0.5/ratio: 0.25}" --set "$NOMOTION")
+source scripts/train_stages.sh
+TAIL=(--val-passes 1 --cache "$OUT/cache")
 stage RUN9 "$INIT" --steps 3000 --set train.val_every=3000
 stage RUN10 RUN9 --steps 2500 --set train.val_every=2500 --set "$YAW"
 stage RUN11 RUN10 --steps 1500 --set train.val_every=1500 "${NARROW[@]}"
