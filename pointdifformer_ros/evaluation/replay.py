@@ -166,7 +166,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           "(default %(default)s; cost x passes)")
     out.add_argument("--recovery-fit", type=_fraction, default=PipelineConfig.recovery_fit,
                      help="refinement: the yaw-hypothesis recovery runs when the best initial guess fits below "
-                          "this (default %(default)s; 0: never)")
+                          "this and the velocity and model guesses, refined, disagree (default %(default)s; 0: never)")
     out.add_argument("--recovery-yaws", type=_yaws, default=PipelineConfig.recovery_yaws_deg, metavar="DEG,DEG,...",
                      help="refinement: the recovery's yaw hypotheses, one model pass each (default "
                           f"{','.join(f'{y:g}' for y in PipelineConfig.recovery_yaws_deg)}; '' for none)")

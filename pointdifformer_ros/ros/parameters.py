@@ -81,7 +81,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("model_passes", _PIPE.model_passes, "model passes per pair, each registering the scan moved by "
               "the estimate so far (cost x passes)", int_range=(1, MAX_PASSES)),
     ParamSpec("recovery_fit", _PIPE.recovery_fit, "the recovery (the model on the scan turned by each of "
-              "recovery_yaws_deg) runs when the best initial guess fits below this; 0 disables it",
+              "recovery_yaws_deg) runs when the best initial guess fits below this and the velocity and model "
+              "guesses, refined, do not agree; 0 disables it",
               float_range=(0.0, 1.0)),
     ParamSpec("recovery_yaws_deg", list(_PIPE.recovery_yaws_deg), "yaw hypotheses of the recovery (deg, in "
               "[-180, 180]; one model pass each); [] disables it", convert=lambda v: tuple(float(x) for x in v)),
