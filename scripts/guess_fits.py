@@ -39,17 +39,17 @@ def record(sequence: Path, model: str | None, perturbation: Perturbation, seed: 
     error); and the pipeline's statistics."""
     calls: dict[float, list] = {}
     stamp = {"now": 0.0}
-    process, best = odometry.OdometryPipeline.process, odometry._best
+    process, best = odometry.OdometryPipeline.process, odometry.best_alignment
 
     def recording_process(self, now, points, times=None):
         stamp["now"] = float(now)
         return process(self, now, points, times)
 
-    def recording_best(alignments, tie):  # called once on the primary guesses, once more after recovery
+    def recording_best(alignments, *args):  # called once on the primary guesses, once more after recovery
         calls.setdefault(stamp["now"], []).append([(a.candidate, a.fit, a.relative) for a in alignments])
-        return best(alignments, tie)
+        return best(alignments, *args)
 
-    odometry.OdometryPipeline.process, odometry._best = recording_process, recording_best
+    odometry.OdometryPipeline.process, odometry.best_alignment = recording_process, recording_best
     registrar = load_registrar(model, "cpu", load=False)
     config = runner.replay_pipeline_config(registrar.preprocess, seed)
     method = runner.PipelineMethod("pointdifformer", registrar, config)
@@ -58,7 +58,7 @@ def record(sequence: Path, model: str | None, perturbation: Perturbation, seed: 
         run, gt = runner.run_method(method, reader, len(reader), perturbation, seed, 0, False)
     finally:
         method.pipeline.close()
-        odometry.OdometryPipeline.process, odometry._best = process, best
+        odometry.OdometryPipeline.process, odometry.best_alignment = process, best
     pairs = []
     for k in range(1, len(run.indices)):
         i, j = run.indices[k - 1], run.indices[k]

@@ -21,7 +21,8 @@ from pointdifformer_ros.atomic import atomic_write_json
 from pointdifformer_ros.datasets import open_sequence
 from pointdifformer_ros.evaluation.metrics import RECALL_THRESHOLDS, pair_errors
 from pointdifformer_ros.geometry import invert
-from pointdifformer_ros.odometry.pipeline import DEFAULT_RECOVERY_FIT, _best
+from pointdifformer_ros.odometry.choice import best_alignment
+from pointdifformer_ros.odometry.pipeline import DEFAULT_RECOVERY_FIT
 from pointdifformer_ros.odometry.refinement import MapRefiner, RefinementConfig
 
 RIGHT_DEG, RIGHT_M = RECALL_THRESHOLDS["rr_1deg_0p3m"]  # replay's strict failures: off at >= 0.3 m or 1 deg
@@ -68,7 +69,8 @@ def run(sequence: Path, pairs: int, max_gap: int, shifts: list[float], low: floa
         for shift in shifts:
             best = coarse
             if coarse.fit < recovery_fit:
-                best = _best([coarse, *refiner.shifted(scan(j), coarse, shift, "shift")], refiner.config.tie)
+                best = best_alignment([coarse, *refiner.shifted(scan(j), coarse, shift, "shift")],
+                                      refiner.config.tie, refiner.config.min_fit)
             row["shifted"][f"{shift:g}"] = [best.fit, *off(best.relative, truth)]
         rows.append(row)
     return rows

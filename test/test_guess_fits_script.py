@@ -21,9 +21,9 @@ def test_knocked_pairs_record_their_guesses_fits_and_errors(tmp_path):
     spec.loader.exec_module(module)
     frames = simulate_sequence(SimConfig(preset="urban", sensor="hdl64", frames=5, seed=4244, traffic=False))
     write_kitti_sequence(tmp_path, frames)
-    before = (odometry.OdometryPipeline.process, odometry._best)
+    before = (odometry.OdometryPipeline.process, odometry.best_alignment)
     pairs, stats = module.record(tmp_path, None, Perturbation(knocks=Knocks(30.0, 2.0, 1.0)), seed=0)
-    assert (odometry.OdometryPipeline.process, odometry._best) == before
+    assert (odometry.OdometryPipeline.process, odometry.best_alignment) == before
     assert len(pairs) == 4 and sum(stats["candidates"].values()) == 5
     refined = [p for p in pairs if p["primary"]]
     assert refined  # knocked by up to 30 deg and 2 m: the guesses are refined coarse, not confirmed

@@ -10,7 +10,8 @@ from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
 from pointdifformer_ros.evaluation.robustness import Knocks, kept_frames
 from pointdifformer_ros.geometry import invert, make_pose, transform_points
 from pointdifformer_ros.model.runtime import load_registrar
-from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig, mirror_twin
+from pointdifformer_ros.odometry.choice import best_alignment, mirror_twin
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 from pointdifformer_ros.odometry.refinement import Alignment
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
@@ -240,6 +241,18 @@ def test_recovery_refuses_mirror_solutions_that_fit_alike():
     assert mirror_twin([truth, near], truth, 0.05) is None  # 60 deg apart: not a mirror
     assert mirror_twin([truth, Alignment(twin.relative, 0.3, "x")], truth, 0.05) is None  # fits far worse
 
+
+def test_a_tie_keeps_the_motion_prior_but_not_under_the_gate():
+    """The velocity guess wins a tie, unless that tie would take the pick under min_fit while
+    another guess fits over it (the map would be rebuilt though a guess passed)."""
+    velocity = Alignment(make_pose(np.eye(3), [1.0, 0, 0]), 0.299, "velocity")
+    model = Alignment(make_pose(np.eye(3), [1.02, 0, 0]), 0.311, "model")
+    assert best_alignment([velocity, model], 0.02, 0.3) is model
+    assert best_alignment([velocity, model], 0.02) is velocity  # no gate: the prior wins the tie
+    assert best_alignment([Alignment(velocity.relative, 0.52, "velocity"), Alignment(model.relative, 0.53, "model")],
+                 0.02, 0.3).candidate == "velocity"  # both over the gate: the prior wins
+    low = [Alignment(velocity.relative, 0.20, "velocity"), Alignment(model.relative, 0.21, "model")]
+    assert best_alignment(low, 0.02, 0.3) is low[0]  # both under it: the prior still wins, and the pipeline falls back
 
 class _TurnedModel:
     """Recovery's model stand-in: each hypothesis returns the scan turned by its yaw."""

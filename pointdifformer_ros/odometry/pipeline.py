@@ -22,6 +22,7 @@ import numpy as np
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import adjoint, invert
 from pointdifformer_ros.model.worker import LocalModel, ModelProcess, ModelProcessError, PendingStep, register_threads
+from pointdifformer_ros.odometry.choice import best_alignment, guesses_agree, mirror_twin
 from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, PreparedScan, RefinementConfig
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.registration import Registrar
@@ -298,9 +299,9 @@ class OdometryPipeline:
                 alignments.append(refiner.coarse(scan, model_rel, "model"))
             if not alignments:
                 raise ScanError("no initial guess (the model gave no valid registration); scan skipped, chain kept")
-            best = _best(alignments, c.tie)
+            best = best_alignment(alignments, c.tie, c.min_fit)
             if (best.fit < cfg.recovery_fit and cfg.recovery_yaws_deg and self._model is not None
-                    and self._previous is not None and not _guesses_agree(alignments, best, c)):
+                    and self._previous is not None and not guesses_agree(alignments, best, c)):
                 best = self._recover(scan, points, alignments, best)
             fine = None
         timings["coarse"] = (time.perf_counter() - t1) * 1e3  # the guesses refined coarse (and recovery)
@@ -371,10 +372,10 @@ class OdometryPipeline:
                                                  self._previous, cfg.model_passes):
             alignments.append(self.refiner.coarse(scan, guess, f"recovery:{yaw:g}"))
         self.stats.recoveries += 1
-        best = _best(alignments, cfg.refine.tie)
+        best = best_alignment(alignments, cfg.refine.tie, cfg.refine.min_fit)
         if best.fit < cfg.recovery_fit and cfg.recovery_shift_m > 0:
             alignments.extend(self.refiner.shifted(scan, best, cfg.recovery_shift_m, "recovery:shift"))
-            best = _best(alignments, cfg.refine.tie)
+            best = best_alignment(alignments, cfg.refine.tie, cfg.refine.min_fit)
         self.stats.recovery_ms += (time.perf_counter() - t0) * 1e3
         if mirror_twin(alignments, best, cfg.refine.ambiguity) is not None:
             self.stats.mirrors += 1
@@ -422,36 +423,6 @@ class OdometryPipeline:
         if gap > 0 and stamp - last > gap:
             return f"time jump of {stamp - last:.3f} s > max_time_gap {gap} s; odometry reset"
         return None
-
-
-def mirror_twin(alignments: list[Alignment], best: Alignment, ambiguity: float) -> Alignment | None:
-    """An alignment that fits about as well as ``best`` (within ``ambiguity``) but is turned more
-    than 90 deg of yaw from it: the mirror solution of a nearly symmetric scene, or None."""
-    yaw = np.degrees(np.arctan2(best.relative[1, 0], best.relative[0, 0]))
-    for other in alignments:
-        turn = np.degrees(np.arctan2(other.relative[1, 0], other.relative[0, 0])) - yaw
-        if other.fit >= best.fit - ambiguity and abs((turn + 180.0) % 360.0 - 180.0) > 90.0:
-            return other
-    return None
-
-
-def _guesses_agree(alignments: list[Alignment], best: Alignment, config: RefinementConfig) -> bool:
-    """Whether the velocity guess and the model's guess, refined, lie in one basin and ``best`` fits
-    (>= min_fit): two guesses, one with no motion prior, found the same pose, so the yaw hypotheses are
-    not needed. A long gap lowers a right fit (live, 0.8 s at 5 m/s: 0.36 for a pose 0.12 m off); the
-    recovery's 2-3 s there made the next gap longer still."""
-    if best.fit < config.min_fit:
-        return False
-    # the coarse results (KISS-ICP's step, listed first under "velocity", is overwritten)
-    refined = {a.candidate: a.relative for a in alignments if a.candidate in ("velocity", "model")}
-    return len(refined) == 2 and config.same_basin(refined["velocity"], refined["model"])
-
-
-def _best(alignments: list[Alignment], tie: float) -> Alignment:
-    """The best-fitting alignment; the first (the velocity guess, when run) wins a tie: where the
-    data cannot tell candidates apart (a corridor), the motion prior is the better bet."""
-    top = max(a.fit for a in alignments)
-    return next(a for a in alignments if a.fit >= top - tie)
 
 
 def covariance_from_quality(quality: float, mode: str = "quality", constant: float = 0.01,

@@ -1,0 +1,40 @@
+"""Which refined guess the pipeline keeps: the best fit (the motion prior wins a tie), whether the
+velocity and model guesses agree (no recovery needed), and mirror solutions of symmetric scenes."""
+from __future__ import annotations
+
+import numpy as np
+
+from pointdifformer_ros.odometry.refinement import Alignment, RefinementConfig
+
+
+def mirror_twin(alignments: list[Alignment], best: Alignment, ambiguity: float) -> Alignment | None:
+    """An alignment that fits about as well as ``best`` (within ``ambiguity``) but is turned more
+    than 90 deg of yaw from it: the mirror solution of a nearly symmetric scene, or None."""
+    yaw = np.degrees(np.arctan2(best.relative[1, 0], best.relative[0, 0]))
+    for other in alignments:
+        turn = np.degrees(np.arctan2(other.relative[1, 0], other.relative[0, 0])) - yaw
+        if other.fit >= best.fit - ambiguity and abs((turn + 180.0) % 360.0 - 180.0) > 90.0:
+            return other
+    return None
+
+
+def guesses_agree(alignments: list[Alignment], best: Alignment, config: RefinementConfig) -> bool:
+    """Whether the velocity guess and the model's guess, refined, lie in one basin and ``best`` fits
+    (>= min_fit): two guesses, one with no motion prior, found the same pose, so the yaw hypotheses are
+    not needed. A long gap lowers a right fit (live, 0.8 s at 5 m/s: 0.36 for a pose 0.12 m off); the
+    recovery's 2-3 s there made the next gap longer still."""
+    if best.fit < config.min_fit:
+        return False
+    # the coarse results (KISS-ICP's step, listed first under "velocity", is overwritten)
+    refined = {a.candidate: a.relative for a in alignments if a.candidate in ("velocity", "model")}
+    return len(refined) == 2 and config.same_basin(refined["velocity"], refined["model"])
+
+
+def best_alignment(alignments: list[Alignment], tie: float, gate: float = 0.0) -> Alignment:
+    """The best-fitting alignment; the first (the velocity guess, when run) wins a tie: where the
+    data cannot tell candidates apart (a corridor), the motion prior is the better bet. A tie does not
+    take the pick under ``gate`` (min_fit) when the top fits over it: a velocity guess at 0.299 beside
+    a model guess at 0.311 would rebuild the map though a guess passed."""
+    top = max(a.fit for a in alignments)
+    floor = top - tie if top < gate else max(top - tie, gate)
+    return next(a for a in alignments if a.fit >= floor)
