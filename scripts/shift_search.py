@@ -69,8 +69,7 @@ def run(sequence: Path, pairs: int, max_gap: int, shifts: list[float], low: floa
         for shift in shifts:
             best = coarse
             if coarse.fit < recovery_fit:
-                best = best_alignment([coarse, *refiner.shifted(scan(j), coarse, shift, "shift")],
-                                      refiner.config.tie, refiner.config.min_fit)
+                best = best_alignment([coarse, *refiner.shifted(scan(j), coarse, shift, "shift")], refiner.config)
             row["shifted"][f"{shift:g}"] = [best.fit, *off(best.relative, truth)]
         rows.append(row)
     return rows

@@ -12,7 +12,7 @@ from pointdifformer_ros.geometry import invert, make_pose, transform_points
 from pointdifformer_ros.model.runtime import load_registrar
 from pointdifformer_ros.odometry.choice import best_alignment, mirror_twin
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
-from pointdifformer_ros.odometry.refinement import Alignment
+from pointdifformer_ros.odometry.refinement import Alignment, RefinementConfig
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
 
@@ -247,12 +247,14 @@ def test_a_tie_keeps_the_motion_prior_but_not_under_the_gate():
     another guess fits over it (the map would be rebuilt though a guess passed)."""
     velocity = Alignment(make_pose(np.eye(3), [1.0, 0, 0]), 0.299, "velocity")
     model = Alignment(make_pose(np.eye(3), [1.02, 0, 0]), 0.311, "model")
-    assert best_alignment([velocity, model], 0.02, 0.3) is model
-    assert best_alignment([velocity, model], 0.02) is velocity  # no gate: the prior wins the tie
+    gated, ungated = RefinementConfig(tie=0.02, min_fit=0.3), RefinementConfig(tie=0.02, min_fit=0.0)
+    assert best_alignment([velocity, model], gated) is model
+    assert best_alignment([velocity, model], ungated) is velocity  # no gate: the prior wins the tie
     assert best_alignment([Alignment(velocity.relative, 0.52, "velocity"), Alignment(model.relative, 0.53, "model")],
-                 0.02, 0.3).candidate == "velocity"  # both over the gate: the prior wins
+                          gated).candidate == "velocity"  # both over the gate: the prior wins
     low = [Alignment(velocity.relative, 0.20, "velocity"), Alignment(model.relative, 0.21, "model")]
-    assert best_alignment(low, 0.02, 0.3) is low[0]  # both under it: the prior still wins, and the pipeline falls back
+    assert best_alignment(low, gated) is low[0]  # both under it: the prior still wins, and the pipeline falls back
+
 
 class _TurnedModel:
     """Recovery's model stand-in: each hypothesis returns the scan turned by its yaw."""

@@ -30,11 +30,11 @@ def guesses_agree(alignments: list[Alignment], best: Alignment, config: Refineme
     return len(refined) == 2 and config.same_basin(refined["velocity"], refined["model"])
 
 
-def best_alignment(alignments: list[Alignment], tie: float, gate: float = 0.0) -> Alignment:
-    """The best-fitting alignment; the first (the velocity guess, when run) wins a tie: where the
-    data cannot tell candidates apart (a corridor), the motion prior is the better bet. A tie does not
-    take the pick under ``gate`` (min_fit) when the top fits over it: a velocity guess at 0.299 beside
-    a model guess at 0.311 would rebuild the map though a guess passed."""
-    top = max(a.fit for a in alignments)
+def best_alignment(alignments: list[Alignment], config: RefinementConfig) -> Alignment:
+    """The best-fitting alignment; the first (the velocity guess, when run) wins a tie (within
+    ``config.tie``): where the data cannot tell candidates apart (a corridor), the motion prior is the
+    better bet. A tie does not take the pick under ``config.min_fit`` when the top fits over it: a
+    velocity guess at 0.299 beside a model guess at 0.311 would rebuild the map though a guess passed."""
+    top, tie, gate = max(a.fit for a in alignments), config.tie, config.min_fit
     floor = top - tie if top < gate else max(top - tie, gate)
     return next(a for a in alignments if a.fit >= floor)

@@ -299,7 +299,7 @@ class OdometryPipeline:
                 alignments.append(refiner.coarse(scan, model_rel, "model"))
             if not alignments:
                 raise ScanError("no initial guess (the model gave no valid registration); scan skipped, chain kept")
-            best = best_alignment(alignments, c.tie, c.min_fit)
+            best = best_alignment(alignments, c)
             if (best.fit < cfg.recovery_fit and cfg.recovery_yaws_deg and self._model is not None
                     and self._previous is not None and not guesses_agree(alignments, best, c)):
                 best = self._recover(scan, points, alignments, best)
@@ -372,10 +372,10 @@ class OdometryPipeline:
                                                  self._previous, cfg.model_passes):
             alignments.append(self.refiner.coarse(scan, guess, f"recovery:{yaw:g}"))
         self.stats.recoveries += 1
-        best = best_alignment(alignments, cfg.refine.tie, cfg.refine.min_fit)
+        best = best_alignment(alignments, cfg.refine)
         if best.fit < cfg.recovery_fit and cfg.recovery_shift_m > 0:
             alignments.extend(self.refiner.shifted(scan, best, cfg.recovery_shift_m, "recovery:shift"))
-            best = best_alignment(alignments, cfg.refine.tie, cfg.refine.min_fit)
+            best = best_alignment(alignments, cfg.refine)
         self.stats.recovery_ms += (time.perf_counter() - t0) * 1e3
         if mirror_twin(alignments, best, cfg.refine.ambiguity) is not None:
             self.stats.mirrors += 1
