@@ -263,23 +263,26 @@ class _TurnedModel:
         return [(y, make_pose(Rotation.from_euler("z", y, degrees=True).as_matrix(), [1.0, 0, 0])) for y in yaws]
 
 
-@pytest.mark.parametrize("primary_fit, expected", [(0.35, "model"), (0.2, "mirror")])
+@pytest.mark.parametrize("primary_fit, expected", [(0.35, "model"), (0.2, "mirror:model")])
 def test_a_mirror_in_the_recovery_keeps_a_primary_guess_that_fits(primary_fit, expected):
     """Recovery runs below recovery_fit (0.4), above min_fit (0.3) too. When its hypotheses find
-    mirror solutions that fit alike, a primary guess that fits (>= min_fit) stands; one that does not
-    gives no pick at all (the map is rebuilt)."""
+    mirror solutions that fit alike (a little better than the primary guess), a primary guess that fits
+    (>= min_fit) stands; one that does not gives no pick at all (the map is rebuilt), and the pose goes on
+    from that primary guess, not from a hypothesis (a live run: the model's estimate 12 m off)."""
     pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", recovery_yaws_deg=(0.0, 180.0)))
     pipeline._model, pipeline._previous = _TurnedModel(), ["encoded"]
-    pipeline.refiner.coarse = lambda scan, guess, candidate: Alignment(guess, primary_fit, candidate)
-    primary = Alignment(make_pose(np.eye(3), [1.0, 0, 0]), primary_fit, "model")
+    pipeline.refiner.coarse = lambda scan, guess, candidate: Alignment(guess, primary_fit + 0.03, candidate)
+    primary = Alignment(make_pose(np.eye(3), [1.3, 0, 0]), primary_fit, "model")
     chosen = pipeline._recover(None, None, [primary], primary)
     assert chosen.candidate == expected and pipeline.stats.recoveries == 1 and pipeline.stats.mirrors == 1
     assert chosen.fit == (primary_fit if expected == "model" else 0.0)
+    assert np.array_equal(chosen.relative, primary.relative)
 
 
 def test_recovery_fit_gates_the_yaw_hypotheses(urban, model):
-    """recovery_fit 0: a 180 deg knock is not recovered (the map is rebuilt); recovery_fit 1: the
-    hypotheses run wherever the guesses are refined, and a primary guess that is right still wins."""
+    """recovery_fit 0, or a gap over recovery_max_gap: a 180 deg knock is not recovered (the map is
+    rebuilt); recovery_fit 1: the hypotheses run wherever the guesses are refined, and a primary guess
+    that is right still wins."""
     frames = urban[:9]
     half_turn = {8: make_pose(Rotation.from_euler("z", 180.0, degrees=True).as_matrix(), np.zeros(3))}
     never = OdometryPipeline(model, PipelineConfig(recovery_fit=0.0))
@@ -288,6 +291,13 @@ def test_recovery_fit_gates_the_yaw_hypotheses(urban, model):
     finally:
         never.close()
     assert never.stats.recoveries == 0 and results[8].candidate == "fallback" and never.stats.map_restarts == 1
+    # the same knock after a gap longer than recovery_max_gap (every gap here, 0.1 s, is): no recovery
+    long_gaps = OdometryPipeline(model, PipelineConfig(recovery_max_gap=0.05))
+    try:
+        results, _ = _run(long_gaps, frames, half_turn)
+    finally:
+        long_gaps.close()
+    assert long_gaps.stats.recoveries == 0 and results[8].candidate == "fallback"
     turn = {8: make_pose(Rotation.from_euler("z", 30.0, degrees=True).as_matrix(), np.zeros(3))}
     always = OdometryPipeline(model, PipelineConfig(recovery_fit=1.0, model_passes=2))
     try:

@@ -244,6 +244,7 @@ def test_error_existing_output_and_bad_options(kitti_root, tmp_path, capsys):
     ("--recovery-yaws", "30,200", "each yaw must be in [-180, 180] degrees"),
     ("--recovery-fit", "high", "expected a number in [0, 1]"),
     ("--recovery-shift", "20", "must be in [0, 10.0]"),
+    ("--recovery-max-gap", "-1", "must be in [0, 60.0]"),
     ("--knocks", "22.5", "expected YAW_DEG,SHIFT_M[,PROB]"),
 ])
 def test_bad_flag_values_name_the_flag(kitti_root, capsys, flag, value, message):

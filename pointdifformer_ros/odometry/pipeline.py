@@ -34,6 +34,8 @@ REFINEMENTS = ("map", "none")
 INITIAL_GUESSES = ("auto", "model", "velocity")
 DEFAULT_RECOVERY_YAWS = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 180.0)
 DEFAULT_RECOVERY_FIT = 0.4
+DEFAULT_RECOVERY_MAX_GAP = 1.5
+MAX_RECOVERY_GAP = 60.0
 DEFAULT_RECOVERY_SHIFT_M = 2.0
 MAX_RECOVERY_SHIFT_M = 10.0
 # The odometry frame is the chain's first scan, so its pose is exact; a tiny variance keeps the
@@ -56,6 +58,11 @@ class PipelineConfig:
     # purpose: a wrong local minimum can fit just over it, where right alignments of the simulated
     # tuning drives (README, Recovery) fit 0.40 or more and wrong ones at most 0.25
     recovery_fit: float = DEFAULT_RECOVERY_FIT
+    # and only over a gap up to this (s; 0: any gap). A recovery costs 2-3 s on a 2-core CPU, so live it
+    # opens a gap that long, over which a right pose fits poorly too, and the next recovery the next (a turn:
+    # gaps of 1.0, 2.4, 2.5, 2.0 s, four map restarts, 73 m off). Above every gap where a recovery helped
+    # (knocks with --drop-frames 10: 0 of 38 off with it or without; 0.6 s failed 3; README, Recovery)
+    recovery_max_gap: float = DEFAULT_RECOVERY_MAX_GAP
     # then, still below recovery_fit, coarse again from the best moved this far along +-x and +-y (m; 0:
     # not): starts 2.5-5 m off land in a wrong minimum. On four simulated tuning drives (scripts/shift_search.py,
     # README, Recovery) 2 m mended 246 of 253 such pairs, 1.5 m 234, 0.5 m 89, 3 m 246; none broke a right one
@@ -94,6 +101,9 @@ class PipelineConfig:
                             f"got {list(self.recovery_yaws_deg)}")
         if not 0.0 <= self.recovery_fit <= 1.0:  # also rejects NaN
             raise UserError(f"recovery_fit must be in [0, 1] (0: no recovery), got {self.recovery_fit}")
+        if not 0.0 <= self.recovery_max_gap <= MAX_RECOVERY_GAP:
+            raise UserError(f"recovery_max_gap must be in [0, {MAX_RECOVERY_GAP:g}] s (0: any gap), "
+                            f"got {self.recovery_max_gap}")
         if not 0.0 <= self.recovery_shift_m <= MAX_RECOVERY_SHIFT_M:
             raise UserError(f"recovery_shift_m must be in [0, {MAX_RECOVERY_SHIFT_M:g}] m (0: no shifted starts), "
                             f"got {self.recovery_shift_m}")
@@ -301,7 +311,8 @@ class OdometryPipeline:
                 raise ScanError("no initial guess (the model gave no valid registration); scan skipped, chain kept")
             best = best_alignment(alignments, c)
             if (best.fit < cfg.recovery_fit and cfg.recovery_yaws_deg and self._model is not None
-                    and self._previous is not None and not guesses_agree(alignments, best, c)):
+                    and self._previous is not None and not guesses_agree(alignments, best, c)
+                    and (cfg.recovery_max_gap <= 0 or float(dt) <= cfg.recovery_max_gap)):  # type: ignore[arg-type]
                 best = self._recover(scan, points, alignments, best)
             fine = None
         timings["coarse"] = (time.perf_counter() - t1) * 1e3  # the guesses refined coarse (and recovery)
@@ -309,17 +320,12 @@ class OdometryPipeline:
         if best.fit < c.min_fit:
             # the best-fitting refined guess, as above, though under the gate: after a long gap a right
             # alignment overlaps less (a 2.1 s gap of a live run: the velocity guess refined 0.18 m off at
-            # fit 0.27, the model's 10 m off). A mirror pick is no pick: the model's estimate, else the prediction
-            if best.candidate != "mirror":
-                fallback, source = best.relative, f"refined {best.candidate.split(':')[0]} guess"
-            elif model_rel is not None:
-                fallback, source = model_rel, "model estimate"
-            else:
-                fallback, source = prediction, "velocity estimate"
+            # fit 0.27, the model's 10 m off). A mirror refusal carries the best refined primary guess
+            fallback, source = best.relative, f"refined {best.candidate.removeprefix('mirror:').split(':')[0]} guess"
             refiner.restart_map(scan, fallback)
             self.stats.map_restarts += 1
             cov = np.diag([1.0] * 3 + [0.1] * 3)  # nothing fitted: a weak constraint, not a confident one
-            why = ("mirror solutions fit alike" if best.candidate == "mirror"
+            why = ("mirror solutions fit alike" if best.candidate.startswith("mirror")
                    else f"best fit {best.fit:.2f} < min_fit {c.min_fit}")
             reason = f"no initial guess fits ({why}); map rebuilt from this scan, pose continued from the {source}"
             return self._commit(stamp, reason, encoded, fallback, best.fit, cov, "fallback", model_rel, dt, timings)
@@ -381,7 +387,9 @@ class OdometryPipeline:
             self.stats.mirrors += 1
             if primary.fit >= cfg.refine.min_fit:
                 return primary  # the hypotheses cannot tell mirrors apart: keep what fitted without them
-            return Alignment(best.relative, 0.0, "mirror")  # a symmetric scene: refuse to pick, fall back
+            # a symmetric scene: refuse to pick; the pose goes on from the best primary guess, refined (a live
+            # run's 2.4 s gap at a turn: the model's estimate 12 m off, continued three times, drifted 73 m)
+            return Alignment(primary.relative, 0.0, f"mirror:{primary.candidate}")
         return best
 
     # ---------------------------------------------------------------- bookkeeping

@@ -12,8 +12,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from pointdifformer_ros.errors import UserError
-from pointdifformer_ros.odometry.pipeline import (INITIAL_GUESSES, MAX_PASSES, MAX_RECOVERY_SHIFT_M, MAX_SAMPLINGS,
-                                                 REFINEMENTS, PipelineConfig)
+from pointdifformer_ros.odometry.pipeline import (INITIAL_GUESSES, MAX_PASSES, MAX_RECOVERY_GAP, MAX_RECOVERY_SHIFT_M,
+                                                  MAX_SAMPLINGS, REFINEMENTS, PipelineConfig)
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.ros.conversions import extrinsic_from_list
 
@@ -84,6 +84,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "recovery_yaws_deg) runs when the best initial guess fits below this and the velocity and model "
               "guesses, refined, do not agree; 0 disables it",
               float_range=(0.0, 1.0)),
+    ParamSpec("recovery_max_gap", _PIPE.recovery_max_gap, "the recovery runs only over a gap since the last "
+              "accepted scan up to this (s): over a longer one a poor fit is what the gap brings, and the "
+              "recovery's 2-3 s would make the next gap longer; 0: any gap", float_range=(0.0, MAX_RECOVERY_GAP)),
     ParamSpec("recovery_yaws_deg", list(_PIPE.recovery_yaws_deg), "yaw hypotheses of the recovery (deg, in "
               "[-180, 180]; one model pass each); [] disables it", convert=lambda v: tuple(float(x) for x in v)),
     ParamSpec("recovery_shift_m", _PIPE.recovery_shift_m, "then, still below recovery_fit, the refinement starts "
@@ -144,7 +147,8 @@ class _Settings:
                               refinement=self.refinement, initial_guess=self.initial_guess,
                               model_process=self.model_process, model_threads=self.model_threads,
                               model_register_threads=self.model_register_threads, model_passes=self.model_passes,
-                              recovery_fit=self.recovery_fit, recovery_yaws_deg=self.recovery_yaws_deg,
+                              recovery_fit=self.recovery_fit, recovery_max_gap=self.recovery_max_gap,
+                              recovery_yaws_deg=self.recovery_yaws_deg,
                               recovery_shift_m=self.recovery_shift_m)
 
     @classmethod
