@@ -20,9 +20,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import numpy as np
+
+from pointdifformer_ros.errors import UserError
 
 DIAGNOSTICS = ("scans_received", "scans_published", "scans_dropped", "map_restarts", "resets", "recoveries")
 
@@ -33,13 +36,16 @@ def record(seconds: float, out: str, topic: str) -> None:
     from nav_msgs.msg import Odometry
     from rclpy.node import Node
 
+    from pointdifformer_ros.datasets.poses import write_tum
+    from pointdifformer_ros.ros.conversions import matrix_from_pose_msg
+
     rclpy.init()
     node = Node("live_scans_recorder")
-    rows, counters = [], {}
+    stamps, poses, counters = [], [], {}
 
     def on_odometry(msg: Odometry) -> None:
-        p, q = msg.pose.pose.position, msg.pose.pose.orientation
-        rows.append([msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9, p.x, p.y, p.z, q.x, q.y, q.z, q.w])
+        stamps.append(msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)
+        poses.append(matrix_from_pose_msg(msg.pose.pose))
 
     def on_diagnostics(msg: DiagnosticArray) -> None:
         for status in msg.status:
@@ -51,33 +57,43 @@ def record(seconds: float, out: str, topic: str) -> None:
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.1)
-    np.savetxt(out, np.array(rows).reshape(-1, 8), fmt="%.9f")
-    print(json.dumps({"odometry_messages": len(rows)} | {k: counters.get(k) for k in DIAGNOSTICS}))
+    write_tum(out, np.array(stamps), np.array(poses).reshape(-1, 4, 4))
+    print(json.dumps({"odometry_messages": len(stamps)} | {k: counters.get(k) for k in DIAGNOSTICS}))
+
+
+def frames_at(bag: str, trajectory: str) -> tuple[list, np.ndarray]:
+    """The frames of ``bag`` at the stamps of the TUM ``trajectory``, and its poses."""
+    from pointdifformer_ros.datasets import open_sequence
+    from pointdifformer_ros.datasets.poses import read_tum
+
+    stamps, poses = read_tum(trajectory)
+    by_stamp = {round(f.stamp, 6): f for f in open_sequence(bag)}
+    missing = [s for s in stamps if round(float(s), 6) not in by_stamp]
+    if missing or not len(stamps):
+        raise UserError(f"{trajectory}: {len(missing)} of {len(stamps)} stamps are not scans of {bag} "
+                        f"(first {missing[0] if missing else '-'})")
+    return [by_stamp[round(float(s), 6)] for s in stamps], poses
 
 
 def replay(bag: str, trajectory: str) -> None:
-    from pointdifformer_ros.datasets import open_sequence
     from pointdifformer_ros.geometry import invert
     from pointdifformer_ros.model.runtime import load_registrar
     from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 
-    wanted = {round(float(s), 6) for s in np.loadtxt(trajectory, ndmin=2)[:, 0]}
-    frames = [f for f in open_sequence(bag) if round(f.stamp, 6) in wanted]
+    frames, _ = frames_at(bag, trajectory)
     registrar = load_registrar(None, load=False)
-    pipeline = OdometryPipeline(registrar, PipelineConfig(preprocess=registrar.preprocess))
-    previous = origin = None
+    pipeline = OdometryPipeline(registrar, PipelineConfig(preprocess=registrar.preprocess))  # the node's defaults
+    origin, drift = invert(frames[0].pose), 0.0
     try:
         for i, frame in enumerate(frames):
             t0 = time.perf_counter()
             step = pipeline.process(frame.stamp, frame.points, frame.time)
             ms = (time.perf_counter() - t0) * 1e3
-            origin = frame.pose if origin is None else origin
-            drift = np.linalg.norm((invert(origin) @ frame.pose)[:3, 3] - step.pose[:3, 3])
-            error = ""
-            if previous is not None:
-                truth = invert(previous.pose) @ frame.pose
+            drift = np.linalg.norm((origin @ frame.pose)[:3, 3] - step.pose[:3, 3])
+            error = "first of a chain"
+            if not step.first:
+                truth = invert(frames[i - 1].pose) @ frame.pose
                 error = f"off {np.linalg.norm((invert(truth) @ step.relative)[:3, 3]):.2f} m, dt {step.dt:.2f} s"
-            previous = frame
             if step.event or step.candidate != "model+velocity":
                 print(f"{i:4d} t {frame.stamp - frames[0].stamp:6.1f} s {ms:6.0f} ms {step.candidate:14s} "
                       f"fit {step.quality:.2f} {error}, end point {drift:.2f} m {step.event or ''}", flush=True)
@@ -88,40 +104,38 @@ def replay(bag: str, trajectory: str) -> None:
 
 
 def error(bag: str, trajectory: str) -> None:
-    from scipy.spatial.transform import Rotation
-
-    from pointdifformer_ros.datasets import open_sequence
     from pointdifformer_ros.geometry import invert
 
-    rows = np.loadtxt(trajectory, ndmin=2)
-    truth = {round(f.stamp, 6): f.pose for f in open_sequence(bag)}
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :3], poses[:, :3, 3] = Rotation.from_quat(rows[:, 4:8]).as_matrix(), rows[:, 1:4]
-    gt = np.array([truth[round(float(s), 6)] for s in rows[:, 0]])
+    frames, poses = frames_at(bag, trajectory)
+    gt = np.array([f.pose for f in frames])
     off = np.linalg.norm((invert(gt[0]) @ gt)[:, :3, 3] - (invert(poses[0]) @ poses)[:, :3, 3], axis=1)
     path = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum()
-    print(f"{len(rows)} poses over {path:.0f} m: end point {off[-1]:.2f} m off, at worst {off.max():.2f} m")
+    print(f"{len(gt)} poses over {path:.0f} m: end point {off[-1]:.2f} m off, at worst {off.max():.2f} m")
 
 
-def main() -> None:
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     rec = sub.add_parser("record", help="write a running node's ~/odometry as a TUM trajectory")
     rec.add_argument("seconds", type=float)
     rec.add_argument("out")
     rec.add_argument("--topic", default="/pointdifformer/odometry")
-    rep = sub.add_parser("replay", help="the default pipeline over the scans of BAG that TRAJECTORY holds")
-    rep.add_argument("bag")
-    rep.add_argument("trajectory", help="TUM trajectory: the first column holds the stamps")
-    err = sub.add_parser("error", help="TRAJECTORY against BAG's ground truth")
-    err.add_argument("bag")
-    err.add_argument("trajectory")
+    for name, text in (("replay", "the default pipeline over the scans of BAG that TRAJECTORY holds"),
+                       ("error", "TRAJECTORY against BAG's ground truth")):
+        command = sub.add_parser(name, help=text)
+        command.add_argument("bag")
+        command.add_argument("trajectory", help="TUM trajectory (scripts/live_scans.py record)")
     args = parser.parse_args()
-    if args.command == "record":
-        record(args.seconds, args.out, args.topic)
-    else:
-        (replay if args.command == "replay" else error)(args.bag, args.trajectory)
+    try:
+        if args.command == "record":
+            record(args.seconds, args.out, args.topic)
+        else:
+            (replay if args.command == "replay" else error)(args.bag, args.trajectory)
+    except (UserError, OSError) as exc:
+        print(f"live_scans: {exc}", file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
