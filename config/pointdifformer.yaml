@@ -21,8 +21,10 @@ pointdifformer:
     model_threads: 1            # torch threads of that process for sampling and encoding (beside the refinement)
     model_register_threads: 0   # ... for the registration and for recovery; 0: auto (2 with float32 attention on a CPU at >= 512 points, else 1: README, Speed)
     model_passes: 1             # model passes per pair, each on the scan moved by the estimate so far; cost x passes
+    velocity_step_gap: 0.45     # s; over a longer gap the velocity guess goes coarse to fine like the others, not straight into KISS-ICP's step (slow and often wrong from a poor prediction); 0: never
     recovery_fit: 0.4           # the best initial guess fits below this (and the velocity and model guesses disagree): try the yaw hypotheses (README, Recovery); 0 disables
     recovery_max_gap: 1.5       # s; ... and only over a gap since the last accepted scan up to this (longer: the gap explains the fit, and the recovery's 2-3 s would lengthen the next gap); 0: any gap
+    recovery_time_limit: 1.5    # s from a scan's arrival: no further hypothesis after it (a recovery blocks the stream; a scan over max_time_gap resets the chain); 0: no limit, replay's poses on any host
     recovery_yaws_deg: [30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 180.0]  # one model pass each; [] disables
     recovery_shift_m: 2.0       # then, still below recovery_fit: start again from the best moved +-2 m in x and y; 0 disables
     # Frames (REP-105). odom_frame is base_frame at the first scan.

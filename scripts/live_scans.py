@@ -7,7 +7,10 @@ ones the live node processed, in order; the others it dropped) and print each sc
 take the plain path (the model confirming KISS-ICP's step) with its time, winning guess, fit, error
 against the bag's ground truth and event; then the counters and the end-point error. ``error``: how
 far the recorded trajectory lies from the bag's ground truth (both from their first pose), at the end
-and at worst. This is how a live run is checked and a live cascade taken apart offline (README,
+and at worst. ``emulate``: the node's pipeline (its defaults, ``recovery_time_limit`` included) over a
+bag as if live at 1x on a host ``--rate`` times slower than this one: each time it finishes a scan it
+takes the newest one that has arrived (``queue_size: 1``), so the gaps open as they would live; printed
+like ``replay``. This is how a live run is checked and a live cascade taken apart offline (README,
 Running live):
 
     .venv/bin/odometry_node --ros-args --params-file config/pointdifformer.yaml -r points:=/points \\
@@ -15,6 +18,7 @@ Running live):
     .venv/bin/python scripts/live_scans.py record 48 run.tum & .venv/bin/pointdifformer play sim_bag --rate 1
     .venv/bin/python scripts/live_scans.py error sim_bag run.tum
     .venv/bin/python scripts/live_scans.py replay sim_bag run.tum
+    .venv/bin/python scripts/live_scans.py emulate sim_bag --rate 1.4
 """
 from __future__ import annotations
 
@@ -22,12 +26,15 @@ import argparse
 import json
 import sys
 import time
+from typing import Callable, Iterator
 
 import numpy as np
 
 from pointdifformer_ros.errors import UserError
+from pointdifformer_ros.odometry.config import DEFAULT_VELOCITY_STEP_GAP, LIVE_RECOVERY_TIME_LIMIT
 
-DIAGNOSTICS = ("scans_received", "scans_published", "scans_dropped", "map_restarts", "resets", "recoveries")
+DIAGNOSTICS = ("scans_received", "scans_published", "scans_dropped", "map_restarts", "resets", "recoveries",
+               "recoveries_cut")
 
 
 def record(seconds: float, out: str, topic: str) -> None:
@@ -76,31 +83,81 @@ def frames_at(bag: str, trajectory: str) -> tuple[list, np.ndarray]:
 
 
 def replay(bag: str, trajectory: str) -> None:
-    from pointdifformer_ros.geometry import invert
-    from pointdifformer_ros.model.runtime import load_registrar
-    from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
+    from pointdifformer_ros.odometry.pipeline import PipelineConfig
 
     frames, _ = frames_at(bag, trajectory)
+    _run(iter(frames), frames[0], lambda pre: PipelineConfig(preprocess=pre, recovery_time_limit=0.0))
+
+
+def arrivals(frames: list, rate: float) -> Iterator:
+    """The frames a live node with ``queue_size: 1`` takes from ``frames`` played at 1x on a host ``rate``
+    times slower than this one: the first, then each time the caller asks for the next (when it has finished
+    the last), the newest whose stamp has passed, bag time running ``rate`` times faster than the clock."""
+    stamps = np.array([f.stamp for f in frames])
+    yield frames[0]
+    start, taken = time.perf_counter(), 0  # the clock starts once the first scan is done (the node warm)
+    while taken < len(frames) - 1:
+        now = stamps[0] + (time.perf_counter() - start) * rate
+        newest = int(np.searchsorted(stamps, now, side="right")) - 1
+        if newest <= taken:
+            time.sleep(max(stamps[taken + 1] - now, 0.0) / rate)
+            continue
+        taken = newest
+        yield frames[taken]
+
+
+def emulate(bag: str, rate: float, limit: float, velocity_step_gap: float, out: str | None) -> None:
+    from pointdifformer_ros.odometry.pipeline import PipelineConfig
+
+    frames = list(_open(bag))
+    if not frames:
+        raise UserError(f"{bag}: no scans")
+    taken = _run(arrivals(frames, rate), frames[0], lambda pre: PipelineConfig(
+        preprocess=pre, recovery_time_limit=limit, velocity_step_gap=velocity_step_gap))
+    print(f"took {len(taken[0])} of {len(frames)} scans")
+    if out:
+        from pointdifformer_ros.datasets.poses import write_tum
+
+        write_tum(out, np.array(taken[0]), np.array(taken[1]))
+
+
+def _open(bag: str) -> Iterator:
+    from pointdifformer_ros.datasets import open_sequence
+
+    return iter(open_sequence(bag))
+
+
+def _run(frames: Iterator, origin_frame: object, config: Callable) -> tuple[list[float], list[np.ndarray]]:
+    """The node's pipeline (``config(preprocess)``) over ``frames``: prints each scan that did not take the
+    plain path, then the counters and the end point's error; returns the stamps and poses published."""
+    from pointdifformer_ros.geometry import invert
+    from pointdifformer_ros.model.runtime import load_registrar
+    from pointdifformer_ros.odometry.pipeline import OdometryPipeline
+
     registrar = load_registrar(None, load=False)
-    pipeline = OdometryPipeline(registrar, PipelineConfig(preprocess=registrar.preprocess))  # the node's defaults
-    origin, drift = invert(frames[0].pose), 0.0
+    pipeline = OdometryPipeline(registrar, config(registrar.preprocess))
+    origin, drift, previous, stamps, poses = invert(origin_frame.pose), 0.0, None, [], []
     try:
         for i, frame in enumerate(frames):
             t0 = time.perf_counter()
             step = pipeline.process(frame.stamp, frame.points, frame.time)
             ms = (time.perf_counter() - t0) * 1e3
+            stamps.append(frame.stamp)
+            poses.append(step.pose)
             drift = np.linalg.norm((origin @ frame.pose)[:3, 3] - step.pose[:3, 3])
             error = "first of a chain"
             if not step.first:
-                truth = invert(frames[i - 1].pose) @ frame.pose
+                truth = invert(previous.pose) @ frame.pose
                 error = f"off {np.linalg.norm((invert(truth) @ step.relative)[:3, 3]):.2f} m, dt {step.dt:.2f} s"
             if step.event or step.candidate != "model+velocity":
-                print(f"{i:4d} t {frame.stamp - frames[0].stamp:6.1f} s {ms:6.0f} ms {step.candidate:14s} "
+                print(f"{i:4d} t {frame.stamp - origin_frame.stamp:6.1f} s {ms:6.0f} ms {step.candidate:14s} "
                       f"fit {step.quality:.2f} {error}, end point {drift:.2f} m {step.event or ''}", flush=True)
+            previous = frame
     finally:
         pipeline.close()
     print(pipeline.stats)
-    print(f"{len(frames)} scans; end point {drift:.2f} m off")
+    print(f"{len(stamps)} scans; end point {drift:.2f} m off")
+    return stamps, poses
 
 
 def error(bag: str, trajectory: str) -> None:
@@ -120,6 +177,14 @@ def main() -> int:
     rec.add_argument("seconds", type=float)
     rec.add_argument("out")
     rec.add_argument("--topic", default="/pointdifformer/odometry")
+    emu = sub.add_parser("emulate", help="the node's pipeline over BAG as if live at 1x on a host RATE times slower")
+    emu.add_argument("bag")
+    emu.add_argument("--rate", type=float, default=1.0, help="how many times slower the emulated host is (default 1)")
+    emu.add_argument("--recovery-time-limit", type=float, default=LIVE_RECOVERY_TIME_LIMIT, metavar="S",
+                     help="the node's default: %(default)s s")
+    emu.add_argument("--velocity-step-gap", type=float, default=DEFAULT_VELOCITY_STEP_GAP, metavar="S",
+                     help="the node's default: %(default)s s")
+    emu.add_argument("--out", help="the poses of the scans taken, as a TUM trajectory (for replay)")
     for name, text in (("replay", "the default pipeline over the scans of BAG that TRAJECTORY holds"),
                        ("error", "TRAJECTORY against BAG's ground truth")):
         command = sub.add_parser(name, help=text)
@@ -129,6 +194,10 @@ def main() -> int:
     try:
         if args.command == "record":
             record(args.seconds, args.out, args.topic)
+        elif args.command == "emulate":
+            if not 0.1 <= args.rate <= 100:
+                raise UserError(f"--rate must be in [0.1, 100], got {args.rate}")
+            emulate(args.bag, args.rate, args.recovery_time_limit, args.velocity_step_gap, args.out)
         else:
             (replay if args.command == "replay" else error)(args.bag, args.trajectory)
     except (UserError, OSError) as exc:

@@ -22,7 +22,7 @@ from pointdifformer_ros.datasets import open_sequence
 from pointdifformer_ros.evaluation.metrics import RECALL_THRESHOLDS, pair_errors
 from pointdifformer_ros.geometry import invert
 from pointdifformer_ros.odometry.choice import best_alignment
-from pointdifformer_ros.odometry.pipeline import DEFAULT_RECOVERY_FIT
+from pointdifformer_ros.odometry.config import DEFAULT_RECOVERY_FIT
 from pointdifformer_ros.odometry.refinement import MapRefiner, RefinementConfig
 
 RIGHT_DEG, RIGHT_M = RECALL_THRESHOLDS["rr_1deg_0p3m"]  # replay's strict failures: off at >= 0.3 m or 1 deg

@@ -56,10 +56,10 @@ def test_the_process_answers_as_this_process_does(frames, registrar, one_thread)
             pending()
         again = child.start(frames[1].points, pre, [0], previous["child"][0])()
         np.testing.assert_allclose(again.relative, b.relative, atol=1e-6)
-        hypotheses = child.hypotheses(frames[1].points, pre, 0, [0.0, 90.0], previous["child"][0])
+        hypotheses = list(child.hypotheses(frames[1].points, pre, 0, [0.0, 90.0], previous["child"][0]))
         assert [yaw for yaw, _ in hypotheses] == [0.0, 90.0]
-        np.testing.assert_allclose(hypotheses[0][1], local.hypotheses(frames[1].points, pre, 0, [0.0],
-                                                                      previous["local"][0])[0][1], atol=1e-5)
+        np.testing.assert_allclose(hypotheses[0][1], next(local.hypotheses(frames[1].points, pre, 0, [0.0],
+                                                                           previous["local"][0]))[1], atol=1e-5)
     finally:
         child.close()
     with pytest.raises(RuntimeError, match="model process has stopped"):
@@ -180,7 +180,7 @@ def test_the_process_answers_to_the_bit_however_long_it_is_left_waiting(frames, 
         pending = child.start(frames[1].points, pre, [0], first.handle)
         time.sleep(1.0)
         busy = pending()
-        yaws = child.hypotheses(frames[1].points, pre, 0, [30.0], first.handle)[0][1]
+        yaws = next(child.hypotheses(frames[1].points, pre, 0, [30.0], first.handle))[1]
     finally:
         child.close()
     np.testing.assert_array_equal(busy.relative, waited.relative)
@@ -189,8 +189,30 @@ def test_the_process_answers_to_the_bit_however_long_it_is_left_waiting(frames, 
     np.testing.assert_array_equal(waited.relative, here)
     local = LocalModel(registrar)
     with torch_threads(2):
-        here_yaws = local.hypotheses(frames[1].points, pre, 0, [30.0], here_first)[0][1]
+        here_yaws = next(local.hypotheses(frames[1].points, pre, 0, [30.0], here_first))[1]
     np.testing.assert_array_equal(yaws, here_yaws)
+
+
+def test_hypotheses_arrive_one_by_one_and_a_stream_closed_early_leaves_the_process_in_step(frames, registrar,
+                                                                                          one_thread):
+    """The recovery refines each hypothesis as it arrives and may stop early (its time limit): closing the
+    stream stops the model process, and what it found before the stop does not reach the next request."""
+    child = ModelProcess(str(registrar.path), "cpu", "float32", threads=1)
+    pre, yaws = registrar.preprocess, [0.0, 30.0, 60.0, 90.0, 180.0]
+    try:
+        first = child.start(frames[0].points, pre, [0], None)()
+        whole = list(child.hypotheses(frames[1].points, pre, 0, yaws, first.handle))
+        stream = child.hypotheses(frames[1].points, pre, 0, yaws, first.handle)
+        assert next(stream)[0] == 0.0
+        stream.close()
+        step = child.start(frames[1].points, pre, [0], first.handle)()
+        again = list(child.hypotheses(frames[1].points, pre, 0, yaws[:2], first.handle))
+    finally:
+        child.close()
+    assert [yaw for yaw, _ in whole] == yaws
+    assert step.relative is not None and step.relative.shape == (4, 4)  # a step's answer, not a stale hypothesis
+    np.testing.assert_allclose(step.relative, whole[0][1], atol=1e-6)  # yaw 0 is the plain registration
+    assert [yaw for yaw, _ in again] == yaws[:2] and np.array_equal(again[1][1], whole[1][1])
 
 
 def test_model_passes_run_alike_in_the_process_and_move_the_estimate(frames, registrar, one_thread):
@@ -204,7 +226,7 @@ def test_model_passes_run_alike_in_the_process_and_move_the_estimate(frames, reg
             for passes in (1, 2):
                 answers[name, passes] = executor.start(frames[2].points, pre, [0], first.handle, passes)().relative
                 first = executor.start(frames[0].points, pre, [0], None)()  # the child keeps only the last two
-            answers[name, "yaws"] = executor.hypotheses(frames[2].points, pre, 0, [0.0, 30.0], first.handle, 2)
+            answers[name, "yaws"] = list(executor.hypotheses(frames[2].points, pre, 0, [0.0, 30.0], first.handle, 2))
     finally:
         child.close()
     np.testing.assert_allclose(answers["child", 2], answers["local", 2], atol=1e-5)

@@ -190,6 +190,8 @@ def test_params_file_loads_through_rcl_to_the_defaults(ros):
     ({"recovery_fit": 1.5}, "recovery_fit must be in [0.0, 1.0]"),
     ({"recovery_shift_m": -2.0}, "recovery_shift_m must be in [0.0, 10.0]"),
     ({"recovery_max_gap": -0.5}, "recovery_max_gap must be in [0.0, 60.0]"),
+    ({"recovery_time_limit": 61.0}, "recovery_time_limit must be in [0.0, 60.0]"),
+    ({"velocity_step_gap": -0.1}, "velocity_step_gap must be in [0.0, 60.0]"),
     ({"recovery_yaws_deg": [30.0, 200.0]}, "parameter recovery_yaws_deg must be finite degrees in [-180, 180]"),
     ({"recovery_yaws_deg": ["a"]}, "recovery_yaws_deg must be a list of numbers"),
 ])

@@ -11,6 +11,7 @@ from pointdifformer_ros.evaluation.robustness import Knocks, kept_frames
 from pointdifformer_ros.geometry import invert, make_pose, transform_points
 from pointdifformer_ros.model.runtime import load_registrar
 from pointdifformer_ros.odometry.choice import best_alignment, mirror_twin
+from pointdifformer_ros.odometry import pipeline as pipeline_module
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 from pointdifformer_ros.odometry.refinement import Alignment, RefinementConfig
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
@@ -82,6 +83,32 @@ def test_dropped_frames_are_bridged_with_a_time_aware_prediction(urban):
     assert _failures(errors, 2.0, 5.0) == 0
     assert _failures(errors, 0.3, 1.0) <= 1 and _failures(errors, 0.3, 1.0) < _failures(kiss_errors, 0.3, 1.0)
     assert np.median(errors[:, 0]) < 0.05
+
+
+@pytest.mark.parametrize("velocity_step_gap, straight", [(0.45, False), (0.0, True)])
+def test_over_a_long_gap_the_velocity_guess_goes_coarse_first(urban, velocity_step_gap, straight):
+    """Live at a turn, KISS-ICP's step from the constant-velocity prediction over a long gap ran 0.5-1.3 s
+    and landed in wrong minima: past velocity_step_gap that guess is refined coarse to fine like the others
+    (0: straight into KISS-ICP's step, as before). With no velocity yet (the chain's second scan, here after
+    0.5 s) KISS-ICP's step keeps its wide start-up gate; 0.1 s gaps take it as always. The poses are right."""
+    frames = [urban[i] for i in (0, 5, 6, 7, 8, 15, 16)]  # gaps 0.5 s (no velocity yet), 0.1 s x 3, 0.7 s, 0.1 s
+    pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", velocity_step_gap=velocity_step_gap))
+    fine, starts = pipeline.refiner.fine, []
+
+    def spy(scan, start):
+        starts.append(start.hessian is None)  # KISS-ICP's step from the prediction itself: no coarse step before
+        return fine(scan, start)
+
+    pipeline.refiner.fine = spy
+    pipeline.process(frames[0].stamp, frames[0].points, frames[0].time)
+    straight_in, errors = [], []
+    for previous, frame in zip(frames, frames[1:]):
+        starts.clear()
+        result = pipeline.process(frame.stamp, frame.points, frame.time)
+        straight_in.append(any(starts))
+        errors.append(_errors(result.relative, invert(previous.pose) @ frame.pose))
+    assert straight_in == [True, True, True, True, straight, True]
+    assert all(t < 0.1 and r < 0.5 for t, r in errors), errors
 
 
 @pytest.mark.parametrize("yaw, rescuer, passes", [(30.0, "model|recovery", 1), (30.0, "model", 2),
@@ -306,6 +333,47 @@ def test_recovery_fit_gates_the_yaw_hypotheses(urban, model):
         always.close()
     translation, rotation = _errors(results[8].relative, truths[8])
     assert always.stats.recoveries >= 1 and translation < 0.3 and rotation < 1.0 and always.stats.map_restarts == 0
+
+
+class _CountedModel:
+    """Recovery's model stand-in: hypotheses one at a time, counting those handed out and whether the
+    stream was closed (a model process is told to stop)."""
+
+    def __init__(self):
+        self.handed, self.closed = 0, False
+
+    def hypotheses(self, points, preprocess, seed, yaws, previous, passes):
+        try:
+            for y in yaws:
+                self.handed += 1
+                yield y, make_pose(Rotation.from_euler("z", y, degrees=True).as_matrix(), [1.0, 0, 0])
+        finally:
+            self.closed = True
+
+
+@pytest.mark.parametrize("limit, refined", [(0.0, 7 + 4), (2.5, 3)])
+def test_the_recovery_time_limit_stops_the_hypotheses_and_the_model(monkeypatch, limit, refined):
+    """Live, a recovery blocks the stream, and a scan over max_time_gap resets the chain: with
+    recovery_time_limit no hypothesis is refined once the scan has taken that long (a clock that each
+    coarse step moves by 1 s: three steps within 2.5 s, no shifted starts), and the model stops making
+    more. Without a limit every hypothesis and the four shifted starts are refined."""
+    clock = [0.0]
+    monkeypatch.setattr(pipeline_module.time, "perf_counter", lambda: clock[0])
+    pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", recovery_time_limit=limit))
+    pipeline._model, pipeline._previous, pipeline._arrival = _CountedModel(), ["encoded"], 0.0
+    coarse = []
+
+    def refine(scan, guess, candidate):
+        clock[0] += 1.0
+        coarse.append(candidate)
+        return Alignment(guess, 0.1, candidate)
+
+    pipeline.refiner.coarse = refine
+    primary = Alignment(np.eye(4), 0.1, "velocity")
+    pipeline._recover(None, None, [primary], primary)
+    assert len(coarse) == refined and pipeline.stats.recoveries == 1 and pipeline.stats.recoveries_cut == (limit > 0)
+    assert pipeline._model.handed == (7 if limit == 0 else 4) and pipeline._model.closed
+    assert (coarse.count("recovery:shift") == 4) == (limit == 0)
 
 
 class _NoHypotheses:

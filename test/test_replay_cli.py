@@ -245,6 +245,8 @@ def test_error_existing_output_and_bad_options(kitti_root, tmp_path, capsys):
     ("--recovery-fit", "high", "expected a number in [0, 1]"),
     ("--recovery-shift", "20", "must be in [0, 10.0]"),
     ("--recovery-max-gap", "-1", "must be in [0, 60.0]"),
+    ("--recovery-time-limit", "-1", "must be in [0, 60.0]"),
+    ("--velocity-step-gap", "nan", "must be in [0, 60.0]"),
     ("--knocks", "22.5", "expected YAW_DEG,SHIFT_M[,PROB]"),
 ])
 def test_bad_flag_values_name_the_flag(kitti_root, capsys, flag, value, message):

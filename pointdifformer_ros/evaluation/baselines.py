@@ -22,7 +22,7 @@ import numpy as np
 
 from pointdifformer_ros.errors import ScanError
 from pointdifformer_ros.geometry import invert
-from pointdifformer_ros.odometry.pipeline import PipelineConfig
+from pointdifformer_ros.odometry.config import PipelineConfig
 from pointdifformer_ros.odometry.refinement import sweep_times
 from pointdifformer_ros.registration import Registration
 from pointdifformer_ros.preprocess import PreprocessConfig

@@ -32,8 +32,8 @@ from pointdifformer_ros.evaluation.robustness import PAPER_CROP_BOX, PAPER_NOISE
 from pointdifformer_ros.evaluation.runner import (MODEL_METHOD, MODEL_ONLY_METHOD, MethodRun, OdometryMethod,
                                                   PipelineMethod, ScanToMapMethod, add_pipeline_stats,
                                                   evaluate_run, replay_pipeline_config, run_all, run_method)
-from pointdifformer_ros.odometry.pipeline import (INITIAL_GUESSES, MAX_PASSES, MAX_RECOVERY_GAP, MAX_RECOVERY_SHIFT_M,
-                                                  MAX_SAMPLINGS, REFINEMENTS, PipelineConfig)
+from pointdifformer_ros.odometry.config import (INITIAL_GUESSES, LIVE_RECOVERY_TIME_LIMIT, MAX_GAP, MAX_PASSES,
+                                                MAX_RECOVERY_SHIFT_M, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig)
 from pointdifformer_ros.optional import require
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.simulator import demo
@@ -89,7 +89,7 @@ def _bounded(kind: Callable[[str], float], low: float, high: float, what: str) -
 _max_gap = _bounded(int, 0, 1000, "an integer number of frames")
 _fraction = _bounded(float, 0, 1, "a number in [0, 1]")
 _shift = _bounded(float, 0, MAX_RECOVERY_SHIFT_M, "a distance in metres")
-_gap = _bounded(float, 0, MAX_RECOVERY_GAP, "a time in seconds")
+_gap = _bounded(float, 0, MAX_GAP, "a time in seconds")
 
 
 def _knocks(text: str) -> Knocks:
@@ -165,12 +165,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--model-passes", type=int, default=PipelineConfig.model_passes,
                      help="model: passes per pair, each on the scan moved by the estimate so far "
                           "(default %(default)s; cost x passes)")
+    out.add_argument("--velocity-step-gap", type=_gap, default=PipelineConfig.velocity_step_gap, metavar="S",
+                     help="refinement: over a longer gap the velocity guess goes coarse to fine like the others, "
+                          "not straight into KISS-ICP's step (default %(default)s s; 0: never)")
     out.add_argument("--recovery-fit", type=_fraction, default=PipelineConfig.recovery_fit,
                      help="refinement: the yaw-hypothesis recovery runs when the best initial guess fits below "
                           "this and the velocity and model guesses, refined, disagree (default %(default)s; 0: never)")
     out.add_argument("--recovery-max-gap", type=_gap, default=PipelineConfig.recovery_max_gap, metavar="S",
                      help="refinement: the recovery runs only over a gap between scans up to this (default "
                           "%(default)s s; 0: any gap)")
+    out.add_argument("--recovery-time-limit", type=_gap, default=PipelineConfig.recovery_time_limit,
+                     metavar="S", help="refinement: no further recovery hypothesis once a scan has taken this long "
+                                       "(wall time; the node's default is "
+                                       f"{LIVE_RECOVERY_TIME_LIMIT:g} s; default %(default)s: no limit, the same poses on any host)")
     out.add_argument("--recovery-yaws", type=_yaws, default=PipelineConfig.recovery_yaws_deg, metavar="DEG,DEG,...",
                      help="refinement: the recovery's yaw hypotheses, one model pass each (default "
                           f"{','.join(f'{y:g}' for y in PipelineConfig.recovery_yaws_deg)}; '' for none)")
@@ -261,14 +268,15 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--model-passes must be in [1, {MAX_PASSES}], got {args.model_passes}")
     config = replay_pipeline_config(None, args.seed, args.samplings, args.refinement, args.initial_guess,
                                     args.model_passes, args.recovery_fit, args.recovery_yaws, args.recovery_shift,
-                                    args.recovery_max_gap)
+                                    args.recovery_max_gap, args.recovery_time_limit, args.velocity_step_gap)
     registrar, model_pre, model_info = (None, None, None)
     if MODEL_METHOD in names and config.uses_model:  # before the input: a missing model fails before a demo simulation
         registrar, model_pre, model_info = _load_model(args)
         model_info.update(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess,
                           model_passes=args.model_passes, recovery_fit=args.recovery_fit,
                           recovery_yaws_deg=list(args.recovery_yaws), recovery_shift_m=args.recovery_shift,
-                          recovery_max_gap=args.recovery_max_gap)
+                          recovery_max_gap=args.recovery_max_gap, recovery_time_limit=args.recovery_time_limit,
+                          velocity_step_gap=args.velocity_step_gap)
     factory, input_info = _open_input(args)
     reader = factory()
     cuda = (args.device if registrar is None else registrar.device).startswith("cuda")

@@ -69,7 +69,8 @@ def format_pipeline_stats(stats: dict[str, object]) -> str:
     rec = int(stats["recoveries"])  # type: ignore[arg-type]
     rec_ms = float(stats["recovery_ms"]) / rec if rec else 0.0  # type: ignore[arg-type]
     return (f"{MODEL_METHOD}: winning initial guess: {cands or '-'}; map restarts {stats['map_restarts']}; "
-            f"recoveries {rec} ({rec_ms:.0f} ms each, mirrors refused {stats.get('mirrors', 0)}); "
+            f"recoveries {rec} ({rec_ms:.0f} ms each, mirrors refused {stats.get('mirrors', 0)}, cut by the time "
+            f"limit {stats.get('recoveries_cut', 0)}); "
             f"degenerate scans {stats['degenerate']}")
 
 

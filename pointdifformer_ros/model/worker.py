@@ -94,18 +94,16 @@ def model_step(registrar: Registrar, points: np.ndarray, preprocess: PreprocessC
 
 def yaw_hypotheses(registrar: Registrar, points: np.ndarray, preprocess: PreprocessConfig, seed: int,
                    yaws_deg: Sequence[float], previous: list[object],
-                   passes: int = 1) -> list[tuple[float, np.ndarray]]:
+                   passes: int = 1) -> Iterator[tuple[float, np.ndarray]]:
     """Recovery: the model (``passes`` passes) on the current scan turned by each yaw, as relative poses
-    of the unturned scan."""
+    of the unturned scan, one yaw at a time (a caller may refine each while the next one is computed)."""
     sampled = preprocess_samplings(points, preprocess, [seed])[0]
-    out = []
     for yaw in yaws_deg:
         turn = make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))
         turned = (sampled @ turn[:3, :3].T).astype(np.float32)
         reg = register_passes(registrar, previous[0], registrar.encode(turned), turned, passes)
         if reg.valid and np.isfinite(reg.rotation).all() and np.isfinite(reg.translation).all():
-            out.append((float(yaw), make_pose(reg.rotation, reg.translation) @ turn))
-    return out
+            yield float(yaw), make_pose(reg.rotation, reg.translation) @ turn
 
 
 # from this many points up the model's chain outlasts the refinement's on a float32 CPU (AVX2, 2 cores: ~118
@@ -143,7 +141,7 @@ class LocalModel:
         return PendingStep(lambda: outcome)
 
     def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
-                   previous: Any, passes: int = 1) -> list[tuple[float, np.ndarray]]:
+                   previous: Any, passes: int = 1) -> Iterator[tuple[float, np.ndarray]]:
         return yaw_hypotheses(self.registrar, points, preprocess, seed, yaws_deg, previous, passes)
 
     def close(self) -> None:
@@ -267,11 +265,31 @@ class ModelProcess:
             return True
 
     def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
-                   previous: Any, passes: int = 1) -> list[tuple[float, np.ndarray]]:
+                   previous: Any, passes: int = 1) -> Iterator[tuple[float, np.ndarray]]:
+        """The yaw hypotheses as the model process finds them: each arrives while the next is computed,
+        so the caller refines one beside the model's work on the next. Closing the iterator early stops
+        the model process after the hypothesis in hand."""
         self._finish_pending()
         xyz = self._points.write(points)
         self._send(("yaws", xyz, preprocess, seed, list(yaws_deg), previous, int(passes)))
-        return self._receive()
+        ended = False
+        try:
+            while True:
+                try:
+                    found = self._receive()
+                except BaseException:
+                    ended = True  # the model process reported an error in place of the rest
+                    raise
+                if found is None:
+                    ended = True
+                    return
+                yield found
+        finally:
+            if not ended:
+                self._send(("stop",))
+                with contextlib.suppress(ScanError):
+                    while self._receive() is not None:  # what it found before the stop arrived
+                        pass
 
     def close(self) -> None:
         self._closer()
@@ -340,6 +358,8 @@ def _serve(conn: Any, path: str, device: str, precision: str, threads: int,
             return
         if message[0] == "close":
             return
+        if message[0] == "stop":  # the end of a stream of hypotheses (below), which has ended
+            continue
         try:
             if message[0] == "step":
                 _, handle, sent, preprocess, seeds, previous, passes = message
@@ -353,8 +373,11 @@ def _serve(conn: Any, path: str, device: str, precision: str, threads: int,
                 _, sent, preprocess, seed, yaws, previous, passes = message
                 points = channel.read(sent)
                 with torch_threads(register_threads):
-                    found = yaw_hypotheses(registrar, points, preprocess, seed, yaws, encodings[previous], passes)
-                conn.send(("ok", found))
+                    for found in yaw_hypotheses(registrar, points, preprocess, seed, yaws, encodings[previous], passes):
+                        conn.send(("ok", found))
+                        if conn.poll():  # "stop" (or "close"): the caller needs no more; read below
+                            break
+                conn.send(("ok", None))
         except ScanError as exc:
             conn.send(("scan", str(exc)))
         except UserError as exc:

@@ -23,102 +23,14 @@ from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.geometry import adjoint, invert
 from pointdifformer_ros.model.worker import LocalModel, ModelProcess, ModelProcessError, PendingStep, register_threads
 from pointdifformer_ros.odometry.choice import best_alignment, guesses_agree, mirror_twin
-from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, PreparedScan, RefinementConfig
-from pointdifformer_ros.preprocess import PreprocessConfig
+from pointdifformer_ros.odometry.config import PipelineConfig
+from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, PreparedScan
 from pointdifformer_ros.registration import Registrar
 
 LOG = logging.getLogger(__name__)
-MAX_SAMPLINGS = 16
-MAX_PASSES = 10
-REFINEMENTS = ("map", "none")
-INITIAL_GUESSES = ("auto", "model", "velocity")
-DEFAULT_RECOVERY_YAWS = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 180.0)
-DEFAULT_RECOVERY_FIT = 0.4
-DEFAULT_RECOVERY_MAX_GAP = 1.5
-MAX_RECOVERY_GAP = 60.0
-DEFAULT_RECOVERY_SHIFT_M = 2.0
-MAX_RECOVERY_SHIFT_M = 10.0
 # The odometry frame is the chain's first scan, so its pose is exact; a tiny variance keeps the
 # accumulated covariance positive definite, as downstream filters require.
 ORIGIN_VARIANCE = 1e-9
-
-
-@dataclass
-class PipelineConfig:
-    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
-    seed: int = 0  # sampling seed, the same for every scan: same scan, same samples
-    samplings: int = 1  # independent samplings per scan whose registrations are averaged
-    max_time_gap: float = 3.0  # seconds; a forward gap up to this is bridged, a larger one resets (<= 0: never)
-    reset_on_backwards: bool = True  # a stamp going backwards resets the chain (else the scan is skipped)
-    refinement: str = "map"  # map: the model's proposal refined against a local map; none: the model alone
-    initial_guess: str = "auto"  # auto: model and constant velocity, best fit wins; or only one of them
-    refine: RefinementConfig = field(default_factory=RefinementConfig)
-    recovery_yaws_deg: tuple[float, ...] = DEFAULT_RECOVERY_YAWS  # tried when the primary guesses fit poorly
-    # the yaw hypotheses run when the best primary guess fits below this (0: never). Above min_fit on
-    # purpose: a wrong local minimum can fit just over it, where right alignments of the simulated
-    # tuning drives (README, Recovery) fit 0.40 or more and wrong ones at most 0.25
-    recovery_fit: float = DEFAULT_RECOVERY_FIT
-    # and only over a gap up to this (s; 0: any gap). A recovery costs 2-3 s on a 2-core CPU, so live it
-    # opens a gap that long, over which a right pose fits poorly too, and the next recovery the next (a turn:
-    # gaps of 1.0, 2.4, 2.5, 2.0 s, four map restarts, 73 m off). Above every gap where a recovery helped
-    # (knocks with --drop-frames 10: 0 of 38 off with it or without; 0.6 s failed 3; README, Recovery)
-    recovery_max_gap: float = DEFAULT_RECOVERY_MAX_GAP
-    # then, still below recovery_fit, coarse again from the best moved this far along +-x and +-y (m; 0:
-    # not): starts 2.5-5 m off land in a wrong minimum. On four simulated tuning drives (scripts/shift_search.py,
-    # README, Recovery) 2 m mended 246 of 253 such pairs, 1.5 m 234, 0.5 m 89, 3 m 246; none broke a right one
-    recovery_shift_m: float = DEFAULT_RECOVERY_SHIFT_M
-    # translation condition number above which the geometry counts as degenerate: replay medians
-    # (metrics.json condition_median) 8.9 on real KITTI, 93.5 on the simulated highway, 166 in the corridor
-    degenerate_condition: float = 150.0
-    # above this (weakly constrained geometry) scan-to-scan GICP's step is tried beside KISS-ICP's:
-    # replay medians 9 in streets, 94 on the simulated highway (25 -> 6 cm RMSE), 177 in the corridor
-    slide_condition: float = 30.0
-    # the model in its own process, on another core beside the refinement (refinement map, a model file);
-    # false: one after the other in this process
-    model_process: bool = True
-    model_threads: int = 1  # torch threads of the model process for sampling and encoding (beside the refinement)
-    # torch threads of the model process for the registration and recovery, fixed for a run (the count moves
-    # torch's results in the last bit: it must not follow timing); 0: auto (worker.register_threads; README, Speed)
-    model_register_threads: int = 0
-    # passes of the model per pair: each further one registers the current scan moved by the estimate so
-    # far (train_global.yaml's held-out pairs within 1 m / 5 deg: 29.6 % with 1 pass, 44.8 % with 5)
-    model_passes: int = 1
-
-    def __post_init__(self) -> None:
-        if not 1 <= self.samplings <= MAX_SAMPLINGS:
-            raise UserError(f"samplings must be in [1, {MAX_SAMPLINGS}], got {self.samplings}")
-        if self.refinement not in REFINEMENTS:
-            raise UserError(f"refinement must be one of {', '.join(REFINEMENTS)}, got {self.refinement!r}")
-        if self.initial_guess not in INITIAL_GUESSES:
-            raise UserError(f"initial_guess must be one of {', '.join(INITIAL_GUESSES)}, got {self.initial_guess!r}")
-        if self.refinement == "none" and self.initial_guess == "velocity":
-            raise UserError("initial_guess velocity needs refinement map (without it there is no estimate)")
-        _check_count("model_threads", self.model_threads)
-        _check_count("model_register_threads (0: auto)", self.model_register_threads, minimum=0)
-        _check_count("model_passes", self.model_passes, MAX_PASSES)
-        if not all(np.isfinite(self.recovery_yaws_deg)) or any(abs(y) > 180 for y in self.recovery_yaws_deg):
-            raise UserError(f"recovery_yaws_deg must be finite degrees in [-180, 180], "
-                            f"got {list(self.recovery_yaws_deg)}")
-        if not 0.0 <= self.recovery_fit <= 1.0:  # also rejects NaN
-            raise UserError(f"recovery_fit must be in [0, 1] (0: no recovery), got {self.recovery_fit}")
-        if not 0.0 <= self.recovery_max_gap <= MAX_RECOVERY_GAP:
-            raise UserError(f"recovery_max_gap must be in [0, {MAX_RECOVERY_GAP:g}] s (0: any gap), "
-                            f"got {self.recovery_max_gap}")
-        if not 0.0 <= self.recovery_shift_m <= MAX_RECOVERY_SHIFT_M:
-            raise UserError(f"recovery_shift_m must be in [0, {MAX_RECOVERY_SHIFT_M:g}] m (0: no shifted starts), "
-                            f"got {self.recovery_shift_m}")
-
-    @property
-    def uses_model(self) -> bool:
-        return self.refinement == "none" or self.initial_guess != "velocity"
-
-
-def _check_count(name: str, value: object, maximum: int | None = None, minimum: int = 1) -> None:
-    """A one-line UserError unless value is an integer >= minimum (and <= maximum)."""
-    out_of_range = value < minimum or (maximum is not None and value > maximum) if isinstance(value, int) else True
-    if isinstance(value, bool) or out_of_range:
-        bounds = f"in [{minimum}, {maximum}]" if maximum is not None else f">= {minimum}"
-        raise UserError(f"{name} must be an integer {bounds}, got {value!r}")
 
 
 @dataclass
@@ -149,6 +61,7 @@ class PipelineStats:
     recoveries: int = 0  # yaw-hypothesis recovery runs
     recovery_ms: float = 0.0
     mirrors: int = 0  # recoveries refused: mirror solutions fitted alike (a symmetric scene)
+    recoveries_cut: int = 0  # recoveries stopped short by recovery_time_limit
     model_restarts: int = 0  # the model process stopped and was started again
     degenerate: int = 0
 
@@ -171,6 +84,7 @@ class OdometryPipeline:
         self.refiner = MapRefiner(self.config.refine) if self.config.refinement == "map" else None
         self._model = self._executor(registrar) if self.config.uses_model else None
         self.stats = PipelineStats()
+        self._arrival = time.perf_counter()
         self.reset()
 
     def _executor(self, registrar: Registrar | None) -> LocalModel | ModelProcess | None:
@@ -208,6 +122,7 @@ class OdometryPipeline:
     def process(self, stamp: float, points: np.ndarray, times: np.ndarray | None = None) -> StepResult:
         """Run one scan (times: per-point seconds, any offset, for deskew). Raises ScanError (chain
         untouched) when the scan cannot be used."""
+        self._arrival = time.perf_counter()  # recovery_time_limit counts from here
         event = self._check_stamp(stamp)
         first = event is not None or self._previous_stamp is None
         if not first and self._previous is None and (self.refiner is None or self.config.initial_guess == "model"):
@@ -274,8 +189,11 @@ class OdometryPipeline:
         prediction = np.eye(4) if first else refiner.predict(float(dt))  # type: ignore[arg-type]
         alignments: list[Alignment] = []
         step = None
-        if not first and cfg.initial_guess != "model":
-            # KISS-ICP's own step from the prediction (its prior holds along a degenerate direction)
+        velocity = not first and cfg.initial_guess != "model"
+        # KISS-ICP's own step from the prediction (its prior holds along a degenerate direction; with no
+        # velocity yet, its initial threshold is the widest gate), unless a long gap makes the prediction poor
+        if velocity and (cfg.velocity_step_gap <= 0 or float(dt) <= cfg.velocity_step_gap  # type: ignore[arg-type]
+                         or not refiner.velocity.any()):
             step = refiner.fine(scan, Alignment(prediction, 0.0, "velocity"))
         t1 = time.perf_counter()
         timings["velocity"] = (t1 - t0) * 1e3 - timings["prepare"]
@@ -303,7 +221,7 @@ class OdometryPipeline:
                 step.candidate = "model+velocity"  # the model confirms the step: one refinement serves both
             best = fine = self._slide(scan, step, prediction)
         else:  # something is off (a gap, a knock, a model far away): refine every guess coarse to fine
-            if step is not None:
+            if velocity:
                 alignments.append(refiner.coarse(scan, prediction, "velocity"))
             if model_rel is not None:
                 alignments.append(refiner.coarse(scan, model_rel, "model"))
@@ -369,17 +287,27 @@ class OdometryPipeline:
     def _recover(self, scan: PreparedScan, points: np.ndarray, alignments: list[Alignment],
                  primary: Alignment) -> Alignment:
         """The primary guesses fit poorly (best: ``primary``): the model on the scan turned by each
-        recovery yaw, each refined coarse; then, if the best still fits below ``recovery_fit``, coarse from
-        it moved by ``recovery_shift_m``. A primary guess still wins a tie."""
+        recovery yaw, each refined coarse while the model works on the next; then, if the best still fits
+        below ``recovery_fit``, coarse from it moved by ``recovery_shift_m``; each only within
+        ``recovery_time_limit``. A primary guess still wins a tie."""
         assert self._model is not None and self.refiner is not None
         t0 = time.perf_counter()
         cfg = self.config
-        for yaw, guess in self._model.hypotheses(points, cfg.preprocess, cfg.seed, cfg.recovery_yaws_deg,
-                                                 self._previous, cfg.model_passes):
-            alignments.append(self.refiner.coarse(scan, guess, f"recovery:{yaw:g}"))
+        limit = self._arrival + cfg.recovery_time_limit if cfg.recovery_time_limit > 0 else float("inf")
+        found = iter(self._model.hypotheses(points, cfg.preprocess, cfg.seed, cfg.recovery_yaws_deg,
+                                            self._previous, cfg.model_passes))
+        try:
+            for yaw, guess in found:
+                if time.perf_counter() >= limit:
+                    break
+                alignments.append(self.refiner.coarse(scan, guess, f"recovery:{yaw:g}"))
+        finally:
+            getattr(found, "close", lambda: None)()  # a model process stops computing hypotheses
         self.stats.recoveries += 1
         best = best_alignment(alignments, cfg.refine)
-        if best.fit < cfg.recovery_fit and cfg.recovery_shift_m > 0:
+        cut = time.perf_counter() >= limit
+        self.stats.recoveries_cut += int(cut)
+        if best.fit < cfg.recovery_fit and cfg.recovery_shift_m > 0 and not cut:
             alignments.extend(self.refiner.shifted(scan, best, cfg.recovery_shift_m, "recovery:shift"))
             best = best_alignment(alignments, cfg.refine)
         self.stats.recovery_ms += (time.perf_counter() - t0) * 1e3

@@ -319,7 +319,7 @@ class OdometryNode(Node):
         pipe = self.pipeline.stats
         values.update({f"initial_guess_{k}": v for k, v in sorted(pipe.candidates.items()) if k != "first"})
         values.update(map_restarts=pipe.map_restarts, recoveries=pipe.recoveries, mirrors_refused=pipe.mirrors,
-                      model_restarts=pipe.model_restarts,
+                      recoveries_cut=pipe.recoveries_cut, model_restarts=pipe.model_restarts,
                       recovery_ms_mean=round(pipe.recovery_ms / pipe.recoveries, 1) if pipe.recoveries else 0.0,
                       degenerate_scans=pipe.degenerate)
         window_degenerate = pipe.degenerate - self._reported_degenerate

@@ -12,8 +12,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from pointdifformer_ros.errors import UserError
-from pointdifformer_ros.odometry.pipeline import (INITIAL_GUESSES, MAX_PASSES, MAX_RECOVERY_GAP, MAX_RECOVERY_SHIFT_M,
-                                                  MAX_SAMPLINGS, REFINEMENTS, PipelineConfig)
+from pointdifformer_ros.odometry.config import (INITIAL_GUESSES, LIVE_RECOVERY_TIME_LIMIT, MAX_GAP, MAX_PASSES,
+                                                MAX_RECOVERY_SHIFT_M, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig)
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.ros.conversions import extrinsic_from_list
 
@@ -80,13 +80,20 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               int_range=(0, 256)),
     ParamSpec("model_passes", _PIPE.model_passes, "model passes per pair, each registering the scan moved by "
               "the estimate so far (cost x passes)", int_range=(1, MAX_PASSES)),
+    ParamSpec("velocity_step_gap", _PIPE.velocity_step_gap, "over a longer gap (s) since the last accepted scan "
+              "the velocity guess goes coarse to fine like the others, not straight into KISS-ICP's step (slow "
+              "and often wrong from a poor prediction); 0: never", float_range=(0.0, MAX_GAP)),
     ParamSpec("recovery_fit", _PIPE.recovery_fit, "the recovery (the model on the scan turned by each of "
               "recovery_yaws_deg) runs when the best initial guess fits below this and the velocity and model "
               "guesses, refined, do not agree; 0 disables it",
               float_range=(0.0, 1.0)),
     ParamSpec("recovery_max_gap", _PIPE.recovery_max_gap, "the recovery runs only over a gap since the last "
               "accepted scan up to this (s): over a longer one a poor fit is what the gap brings, and the "
-              "recovery's 2-3 s would make the next gap longer; 0: any gap", float_range=(0.0, MAX_RECOVERY_GAP)),
+              "recovery's 2-3 s would make the next gap longer; 0: any gap", float_range=(0.0, MAX_GAP)),
+    ParamSpec("recovery_time_limit", LIVE_RECOVERY_TIME_LIMIT, "wall time (s) from a scan's arrival after which "
+              "its recovery tries no further hypothesis: a recovery blocks the stream, and a scan that takes longer "
+              "than max_time_gap resets the chain; 0: no limit (the same poses as replay on any host)",
+              float_range=(0.0, MAX_GAP)),
     ParamSpec("recovery_yaws_deg", list(_PIPE.recovery_yaws_deg), "yaw hypotheses of the recovery (deg, in "
               "[-180, 180]; one model pass each); [] disables it", convert=lambda v: tuple(float(x) for x in v)),
     ParamSpec("recovery_shift_m", _PIPE.recovery_shift_m, "then, still below recovery_fit, the refinement starts "
@@ -147,9 +154,9 @@ class _Settings:
                               refinement=self.refinement, initial_guess=self.initial_guess,
                               model_process=self.model_process, model_threads=self.model_threads,
                               model_register_threads=self.model_register_threads, model_passes=self.model_passes,
-                              recovery_fit=self.recovery_fit, recovery_max_gap=self.recovery_max_gap,
+                              velocity_step_gap=self.velocity_step_gap, recovery_fit=self.recovery_fit, recovery_max_gap=self.recovery_max_gap,
                               recovery_yaws_deg=self.recovery_yaws_deg,
-                              recovery_shift_m=self.recovery_shift_m)
+                              recovery_shift_m=self.recovery_shift_m, recovery_time_limit=self.recovery_time_limit)
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> Any:
