@@ -112,8 +112,9 @@ def emulate(bag: str, rate: float, limit: float, velocity_step_gap: float, out: 
     frames = list(_open(bag))
     if not frames:
         raise UserError(f"{bag}: no scans")
+    # the limit is wall time on the emulated host: R times less here, where everything runs R times faster
     taken = _run(arrivals(frames, rate), frames[0], lambda pre: PipelineConfig(
-        preprocess=pre, recovery_time_limit=limit, velocity_step_gap=velocity_step_gap))
+        preprocess=pre, recovery_time_limit=limit / rate, velocity_step_gap=velocity_step_gap))
     print(f"took {len(taken[0])} of {len(frames)} scans")
     if out:
         from pointdifformer_ros.datasets.poses import write_tum

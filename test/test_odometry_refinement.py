@@ -10,6 +10,7 @@ from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
 from pointdifformer_ros.evaluation.robustness import Knocks, kept_frames
 from pointdifformer_ros.geometry import invert, make_pose, transform_points
 from pointdifformer_ros.model.runtime import load_registrar
+from pointdifformer_ros.model.worker import ModelOutcome, PendingStep
 from pointdifformer_ros.odometry.choice import best_alignment, mirror_twin
 from pointdifformer_ros.odometry import pipeline as pipeline_module
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
@@ -217,6 +218,34 @@ def test_with_nothing_over_the_gate_the_best_refined_guess_continues_the_pose(ur
     assert _errors(prediction, truth)[0] > 0.5
     translation, rotation = _errors(result.relative, truth)
     assert translation < 0.1 and rotation < 0.5 and result.covariance[0, 0] >= 1.0
+
+
+class _FarModel:
+    """The model's stand-in: every registration 10 m off, as the model is beyond the motions it knows."""
+
+    def start(self, points, preprocess, seeds, previous, passes):
+        return PendingStep(lambda: ModelOutcome("encoded", make_pose(np.eye(3), [10.0, 0.0, 0.0]), 0.5))
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("last, carried", [(8, "model"), (23, "velocity")])
+def test_over_a_gap_past_recovery_max_gap_nothing_fitting_carries_the_motion_prior(urban, last, carried):
+    """Nothing fits (the model's refined guess 0.16, the velocity guess 0.12, as at a live 1.8 s gap where
+    the model's was 10.8 m off and the velocity guess 1.8 m): over a gap up to recovery_max_gap the better fit
+    continues the pose; over a longer one (2 s here) the refined velocity guess does."""
+    pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", recovery_yaws_deg=()))
+    pipeline._model = _FarModel()
+    for f in urban[:4]:
+        pipeline.process(f.stamp, f.points, f.time)
+    fits = {"velocity": 0.12, "model": 0.16}
+    pipeline.refiner.coarse = lambda scan, guess, candidate: Alignment(guess, fits[candidate], candidate)
+    prediction = pipeline.refiner.predict(urban[last].stamp - urban[3].stamp)
+    result = pipeline.process(urban[last].stamp, urban[last].points, urban[last].time)
+    assert result.candidate == "fallback" and f"refined {carried} guess" in result.event
+    expected = prediction if carried == "velocity" else make_pose(np.eye(3), [10.0, 0.0, 0.0])
+    np.testing.assert_allclose(result.relative, expected, atol=1e-9)
 
 
 def test_guesses_that_agree_need_no_yaw_hypotheses(urban, model):

@@ -238,8 +238,15 @@ class OdometryPipeline:
         if best.fit < c.min_fit:
             # the best-fitting refined guess, as above, though under the gate: after a long gap a right
             # alignment overlaps less (a 2.1 s gap of a live run: the velocity guess refined 0.18 m off at
-            # fit 0.27, the model's 10 m off). A mirror refusal carries the best refined primary guess
-            fallback, source = best.relative, f"refined {best.candidate.removeprefix('mirror:').split(':')[0]} guess"
+            # fit 0.27, the model's 10 m off). Over a gap longer than recovery_max_gap the refined velocity
+            # guess: under the gate a fit says little, and the model is beyond the motions it knows (a live
+            # 1.8 s gap: the model's 10.8 m off at fit 0.16, the velocity guess 1.8 m at 0.12). A mirror
+            # refusal carries the best refined primary guess
+            carried = best
+            if 0 < cfg.recovery_max_gap < float(dt):  # type: ignore[arg-type]
+                carried = max((a for a in alignments if a.candidate == "velocity"), key=lambda a: a.fit, default=best)
+            fallback = carried.relative
+            source = f"refined {carried.candidate.removeprefix('mirror:').split(':')[0]} guess"
             refiner.restart_map(scan, fallback)
             self.stats.map_restarts += 1
             cov = np.diag([1.0] * 3 + [0.1] * 3)  # nothing fitted: a weak constraint, not a confident one
