@@ -109,23 +109,23 @@ def arrivals(frames: list, rate: float) -> Iterator:
 def emulate(bag: str, rate: float, limit: float, velocity_step_gap: float, out: str | None) -> None:
     from pointdifformer_ros.odometry.pipeline import PipelineConfig
 
-    frames = list(_open(bag))
+    from pointdifformer_ros.datasets import open_sequence
+
+    frames = list(open_sequence(bag))
     if not frames:
         raise UserError(f"{bag}: no scans")
-    # the limit is wall time on the emulated host: R times less here, where everything runs R times faster
-    taken = _run(arrivals(frames, rate), frames[0], lambda pre: PipelineConfig(
-        preprocess=pre, recovery_time_limit=limit / rate, velocity_step_gap=velocity_step_gap))
+    def config(preprocess: object) -> PipelineConfig:
+        checked = PipelineConfig(preprocess=preprocess, recovery_time_limit=limit, velocity_step_gap=velocity_step_gap)
+        # the limit is wall time on the emulated host: R times less here, where everything runs R times faster
+        checked.recovery_time_limit = limit / rate
+        return checked
+
+    taken = _run(arrivals(frames, rate), frames[0], config)
     print(f"took {len(taken[0])} of {len(frames)} scans")
     if out:
         from pointdifformer_ros.datasets.poses import write_tum
 
         write_tum(out, np.array(taken[0]), np.array(taken[1]))
-
-
-def _open(bag: str) -> Iterator:
-    from pointdifformer_ros.datasets import open_sequence
-
-    return iter(open_sequence(bag))
 
 
 def _run(frames: Iterator, origin_frame: object, config: Callable) -> tuple[list[float], list[np.ndarray]]:

@@ -2,8 +2,6 @@
 pipeline is left as it was (the script patches two of its functions while it runs)."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 
@@ -12,13 +10,11 @@ from pointdifformer_ros.evaluation.robustness import Knocks, Perturbation
 from pointdifformer_ros.odometry import pipeline as odometry
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "guess_fits.py"
+from script_helpers import load_script
 
 
 def test_knocked_pairs_record_their_guesses_fits_and_errors(tmp_path):
-    spec = importlib.util.spec_from_file_location("guess_fits", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("guess_fits")
     frames = simulate_sequence(SimConfig(preset="urban", sensor="hdl64", frames=5, seed=4244, traffic=False))
     write_kitti_sequence(tmp_path, frames)
     before = (odometry.OdometryPipeline.process, odometry.best_alignment)

@@ -1,26 +1,19 @@
 """scripts/live_scans.py: the live node's stream emulated offline takes the scans a live node would."""
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 import time
-from pathlib import Path
 from types import SimpleNamespace
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "live_scans.py"
+from script_helpers import SCRIPTS, load_script
 
-
-def _script():
-    spec = importlib.util.spec_from_file_location("live_scans", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+SCRIPT = SCRIPTS / "live_scans.py"
 
 
 def _taken(frames, rate, work_s):
     taken = []
-    for frame in _script().arrivals(frames, rate):
+    for frame in load_script("live_scans").arrivals(frames, rate):
         taken.append(frame.stamp)
         time.sleep(work_s)
     return taken

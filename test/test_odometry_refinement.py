@@ -389,7 +389,7 @@ def test_the_recovery_time_limit_stops_the_hypotheses_and_the_model(monkeypatch,
     clock = [0.0]
     monkeypatch.setattr(pipeline_module.time, "perf_counter", lambda: clock[0])
     pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", recovery_time_limit=limit))
-    pipeline._model, pipeline._previous, pipeline._arrival = _CountedModel(), ["encoded"], 0.0
+    pipeline._model, pipeline._previous = _CountedModel(), ["encoded"]
     coarse = []
 
     def refine(scan, guess, candidate):
@@ -399,7 +399,7 @@ def test_the_recovery_time_limit_stops_the_hypotheses_and_the_model(monkeypatch,
 
     pipeline.refiner.coarse = refine
     primary = Alignment(np.eye(4), 0.1, "velocity")
-    pipeline._recover(None, None, [primary], primary)
+    pipeline._recover(None, None, [primary], primary, limit if limit > 0 else float("inf"))  # the scan began at 0
     assert len(coarse) == refined and pipeline.stats.recoveries == 1 and pipeline.stats.recoveries_cut == (limit > 0)
     assert pipeline._model.handed == (7 if limit == 0 else 4) and pipeline._model.closed
     assert (coarse.count("recovery:shift") == 4) == (limit == 0)

@@ -1,23 +1,14 @@
 """scripts/pipeline_rounds.py: times the default pipeline beside KISS-ICP, round by round, and says what is wrong."""
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "pipeline_rounds.py"
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("pipeline_rounds", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from script_helpers import load_script
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +24,7 @@ def scans(tmp_path_factory):
 
 def test_rounds_time_every_scan_after_the_first_two(scans, tmp_path, capsys):
     out = tmp_path / "rounds.json"
-    assert _script().main([str(scans), "--rounds", "2", "--register-threads", "1", "--out", str(out)]) == 0
+    assert load_script("pipeline_rounds").main([str(scans), "--rounds", "2", "--register-threads", "1", "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     assert len(result["pipeline_ms"]) == len(result["kiss_icp_ms"]) == 4  # 2 rounds x (4 scans - 2)
     assert all(ms > 0 for ms in result["pipeline_ms"] + result["kiss_icp_ms"])
@@ -43,8 +34,8 @@ def test_rounds_time_every_scan_after_the_first_two(scans, tmp_path, capsys):
 
 def test_bad_input_is_one_line(scans, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_:
-        _script().main([str(tmp_path), "--rounds", "1"])
+        load_script("pipeline_rounds").main([str(tmp_path), "--rounds", "1"])
     assert exit_.value.code == 2 and "found 0" in capsys.readouterr().err
-    assert _script().main([str(scans), "--rounds", "1", "--model", str(tmp_path / "missing.pt2")]) == 1
+    assert load_script("pipeline_rounds").main([str(scans), "--rounds", "1", "--model", str(tmp_path / "missing.pt2")]) == 1
     err = capsys.readouterr().err
     assert err.startswith("error: ") and len(err.strip().splitlines()) == 1

@@ -1,20 +1,16 @@
 """scripts/repeatability.py: every preprocessing option it measures gives the model's 512 points, deterministically."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "repeatability.py"
+from script_helpers import load_script
 
 
 def test_every_option_samples_512_points_the_same_way_twice():
-    spec = importlib.util.spec_from_file_location("repeatability", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("repeatability")
     scan = next(iter(simulate_sequence(SimConfig(preset="urban", sensor="vlp16", frames=1, seed=5, traffic=False))))
     for name, option in module.OPTIONS.items():
         a, b = module.sample(scan.points, option, seed=1), module.sample(scan.points, option, seed=1)

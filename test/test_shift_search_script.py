@@ -2,19 +2,15 @@
 recovery's shifted starts; counted against ground truth, seeded."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 from pointdifformer_ros.datasets.kitti import write_kitti_sequence
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "shift_search.py"
+from script_helpers import load_script
 
 
 def test_shifted_starts_mend_pairs_started_out_of_reach(tmp_path):
-    spec = importlib.util.spec_from_file_location("shift_search", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("shift_search")
     write_kitti_sequence(tmp_path, simulate_sequence(SimConfig(preset="urban", sensor="hdl64", frames=6, seed=4245,
                                                                traffic=False)))
     rows = module.run(tmp_path, pairs=12, max_gap=2, shifts=[0.0, 2.0], low=4.0, high=6.0, yaw_deg=3.0, seed=1,

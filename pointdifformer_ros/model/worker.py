@@ -272,24 +272,15 @@ class ModelProcess:
         self._finish_pending()
         xyz = self._points.write(points)
         self._send(("yaws", xyz, preprocess, seed, list(yaws_deg), previous, int(passes)))
-        ended = False
         try:
-            while True:
-                try:
-                    found = self._receive()
-                except BaseException:
-                    ended = True  # the model process reported an error in place of the rest
-                    raise
-                if found is None:
-                    ended = True
-                    return
+            while (found := self._receive()) is not None:  # an error there ends the stream: it propagates
                 yield found
-        finally:
-            if not ended:
-                self._send(("stop",))
-                with contextlib.suppress(ScanError):
-                    while self._receive() is not None:  # what it found before the stop arrived
-                        pass
+        except GeneratorExit:  # closed early
+            self._send(("stop",))
+            with contextlib.suppress(ScanError):
+                while self._receive() is not None:  # what it found before the stop arrived
+                    pass
+            raise
 
     def close(self) -> None:
         self._closer()

@@ -84,7 +84,6 @@ class OdometryPipeline:
         self.refiner = MapRefiner(self.config.refine) if self.config.refinement == "map" else None
         self._model = self._executor(registrar) if self.config.uses_model else None
         self.stats = PipelineStats()
-        self._arrival = time.perf_counter()
         self.reset()
 
     def _executor(self, registrar: Registrar | None) -> LocalModel | ModelProcess | None:
@@ -122,7 +121,6 @@ class OdometryPipeline:
     def process(self, stamp: float, points: np.ndarray, times: np.ndarray | None = None) -> StepResult:
         """Run one scan (times: per-point seconds, any offset, for deskew). Raises ScanError (chain
         untouched) when the scan cannot be used."""
-        self._arrival = time.perf_counter()  # recovery_time_limit counts from here
         event = self._check_stamp(stamp)
         first = event is not None or self._previous_stamp is None
         if not first and self._previous is None and (self.refiner is None or self.config.initial_guess == "model"):
@@ -192,8 +190,7 @@ class OdometryPipeline:
         velocity = not first and cfg.initial_guess != "model"
         # KISS-ICP's own step from the prediction (its prior holds along a degenerate direction; with no
         # velocity yet, its initial threshold is the widest gate), unless a long gap makes the prediction poor
-        if velocity and (cfg.velocity_step_gap <= 0 or float(dt) <= cfg.velocity_step_gap  # type: ignore[arg-type]
-                         or not refiner.velocity.any()):
+        if velocity and (not _longer(dt, cfg.velocity_step_gap) or not refiner.velocity.any()):
             step = refiner.fine(scan, Alignment(prediction, 0.0, "velocity"))
         t1 = time.perf_counter()
         timings["velocity"] = (t1 - t0) * 1e3 - timings["prepare"]
@@ -230,8 +227,9 @@ class OdometryPipeline:
             best = best_alignment(alignments, c)
             if (best.fit < cfg.recovery_fit and cfg.recovery_yaws_deg and self._model is not None
                     and self._previous is not None and not guesses_agree(alignments, best, c)
-                    and (cfg.recovery_max_gap <= 0 or float(dt) <= cfg.recovery_max_gap)):  # type: ignore[arg-type]
-                best = self._recover(scan, points, alignments, best)
+                    and not _longer(dt, cfg.recovery_max_gap)):
+                limit = cfg.recovery_time_limit
+                best = self._recover(scan, points, alignments, best, t_start + limit if limit > 0 else float("inf"))
             fine = None
         timings["coarse"] = (time.perf_counter() - t1) * 1e3  # the guesses refined coarse (and recovery)
         t2 = time.perf_counter()
@@ -243,7 +241,7 @@ class OdometryPipeline:
             # 1.8 s gap: the model's 10.8 m off at fit 0.16, the velocity guess 1.8 m at 0.12). A mirror
             # refusal carries the best refined primary guess
             carried = best
-            if 0 < cfg.recovery_max_gap < float(dt):  # type: ignore[arg-type]
+            if _longer(dt, cfg.recovery_max_gap):
                 carried = max((a for a in alignments if a.candidate == "velocity"), key=lambda a: a.fit, default=best)
             fallback = carried.relative
             source = f"refined {carried.candidate.removeprefix('mirror:').split(':')[0]} guess"
@@ -292,27 +290,26 @@ class OdometryPipeline:
         return (redone, again) if again.fit >= found.fit - c.tie else (scan, found)
 
     def _recover(self, scan: PreparedScan, points: np.ndarray, alignments: list[Alignment],
-                 primary: Alignment) -> Alignment:
+                 primary: Alignment, deadline: float = float("inf")) -> Alignment:
         """The primary guesses fit poorly (best: ``primary``): the model on the scan turned by each
         recovery yaw, each refined coarse while the model works on the next; then, if the best still fits
-        below ``recovery_fit``, coarse from it moved by ``recovery_shift_m``; each only within
-        ``recovery_time_limit``. A primary guess still wins a tie."""
+        below ``recovery_fit``, coarse from it moved by ``recovery_shift_m``; each only before ``deadline``
+        (``time.perf_counter``: the scan's start plus ``recovery_time_limit``). A primary guess still wins a tie."""
         assert self._model is not None and self.refiner is not None
         t0 = time.perf_counter()
         cfg = self.config
-        limit = self._arrival + cfg.recovery_time_limit if cfg.recovery_time_limit > 0 else float("inf")
         found = iter(self._model.hypotheses(points, cfg.preprocess, cfg.seed, cfg.recovery_yaws_deg,
                                             self._previous, cfg.model_passes))
         try:
             for yaw, guess in found:
-                if time.perf_counter() >= limit:
+                if time.perf_counter() >= deadline:
                     break
                 alignments.append(self.refiner.coarse(scan, guess, f"recovery:{yaw:g}"))
         finally:
             getattr(found, "close", lambda: None)()  # a model process stops computing hypotheses
         self.stats.recoveries += 1
         best = best_alignment(alignments, cfg.refine)
-        cut = time.perf_counter() >= limit
+        cut = time.perf_counter() >= deadline
         self.stats.recoveries_cut += int(cut)
         if best.fit < cfg.recovery_fit and cfg.recovery_shift_m > 0 and not cut:
             alignments.extend(self.refiner.shifted(scan, best, cfg.recovery_shift_m, "recovery:shift"))
@@ -366,6 +363,11 @@ class OdometryPipeline:
         if gap > 0 and stamp - last > gap:
             return f"time jump of {stamp - last:.3f} s > max_time_gap {gap} s; odometry reset"
         return None
+
+
+def _longer(dt: float | None, setting: float) -> bool:
+    """Whether a gap ``dt`` exceeds a gap setting (0: no setting, never)."""
+    return dt is not None and 0 < setting < dt
 
 
 def covariance_from_quality(quality: float, mode: str = "quality", constant: float = 0.01,
