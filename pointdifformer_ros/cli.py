@@ -20,6 +20,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("pointdifformer_ros.evaluation.replay", "run the odometry pipeline on a bag or dataset and evaluate it"),
     "soak": ("pointdifformer_ros.ros.soak", "soak test: many scans through the running node, resident memory sampled"),
     "play": ("pointdifformer_ros.ros.play", "publish a bag's PointCloud2 scans (and ground truth, /clock) over ROS 2"),
+    "dds-profile": ("pointdifformer_ros.ros.dds_profile",
+                    "print the path of the Fast DDS profile for large scans over best effort (for a LiDAR driver)"),
     "train": ("pointdifformer_ros.training.cli", "train PointDifformer on simulated or recorded sequences"),
     "export": ("pointdifformer_ros.model.export", "export a training checkpoint to a self-contained model artifact"),
     "bench": ("pointdifformer_ros.evaluation.bench", "measure per-scan model latency by stage"),

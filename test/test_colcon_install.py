@@ -62,12 +62,12 @@ def test_install_space_layout(workspace):
     prefix = workspace / "install" / PACKAGE
     assert sorted(p.name for p in (prefix / "lib" / PACKAGE).iterdir()) == ["odometry_node", "pointdifformer"]
     share = prefix / "share" / PACKAGE
-    for name in ("package.xml", "config/pointdifformer.yaml", "config/pointdifformer.rviz", "config/fastdds_large_scans.xml",
-                 "launch/odometry.launch.py"):
+    for name in ("package.xml", "config/pointdifformer.yaml", "config/pointdifformer.rviz", "launch/odometry.launch.py"):
         assert (share / name).is_file(), name
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE).is_file()
     site = next((prefix / "lib").glob("python3*/site-packages"))
     assert (site / PACKAGE / "models" / "pointdifformer.pt2").is_file()
+    assert (site / PACKAGE / "ros" / "fastdds_large_scans.xml").is_file()  # play loads it
 
 
 def test_installed_cli_runs_from_the_install_space(workspace):

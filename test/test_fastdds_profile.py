@@ -1,4 +1,5 @@
-"""config/fastdds_large_scans.xml: Fast DDS loads it and gives the process a 16 MB shared-memory segment.
+"""The package's Fast DDS profile for large scans: Fast DDS loads it and maps a 16 MB shared-memory
+segment; who loads it (play, unless the user chose a profile or another RMW); ``pointdifformer dds-profile``.
 
 The segment's size is read from the process's own memory map (Linux), so a profile that Fast DDS
 cannot parse, or that no longer reaches the transport, fails here rather than as lost scans.
@@ -12,9 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from test_node_support import ROOT, subprocess_env
+from test_node_support import cli_command, subprocess_env
 
-PROFILE = ROOT / "config" / "fastdds_large_scans.xml"
+from pointdifformer_ros.ros.dds_profile import LARGE_SCANS_PROFILE as PROFILE  # noqa: E402
+from pointdifformer_ros.ros.dds_profile import PROFILE_ENV, large_scans_profile  # noqa: E402
 
 # Publishes one message, then prints the largest Fast DDS data segment this process has mapped.
 SEGMENT_PROBE = r"""
@@ -55,3 +57,27 @@ def test_the_large_scans_profile_gives_a_16_mb_segment():
     default = _largest_segment(None)
     assert 0 < default < 1 << 20  # Fast DDS's default: 512 KB and its bookkeeping
     assert _largest_segment(PROFILE) >= 16 << 20
+
+
+@pytest.mark.parametrize("env, loads", [
+    ({}, True),
+    ({"RMW_IMPLEMENTATION": "rmw_fastrtps_cpp"}, True),
+    ({"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}, False),  # not Fast DDS: nothing to set
+    ({PROFILE_ENV: "/etc/my_profile.xml"}, False),  # the user's own profile stays
+])
+def test_the_profile_is_loaded_unless_the_user_chose(monkeypatch, env, loads):
+    for key in (PROFILE_ENV, "RMW_IMPLEMENTATION"):  # set first, so that monkeypatch restores their absence too
+        monkeypatch.setenv(key, "")
+        monkeypatch.delenv(key)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    with large_scans_profile() as profile:
+        assert profile == (PROFILE if loads else None)
+        assert os.environ.get(PROFILE_ENV) == (str(PROFILE) if loads else env.get(PROFILE_ENV))
+    assert os.environ.get(PROFILE_ENV) == env.get(PROFILE_ENV)  # as before
+
+
+def test_the_cli_prints_the_profile_path():
+    result = subprocess.run([*cli_command(), "dds-profile"], env=subprocess_env(), capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 0 and Path(result.stdout.strip()) == PROFILE and PROFILE.is_file()

@@ -26,7 +26,6 @@ from pointdifformer_ros.geometry import invert  # noqa: E402
 from pointdifformer_ros.ros.conversions import extrinsic_from_list, matrix_from_pose_msg  # noqa: E402
 
 SHIPPED = ROOT / "pointdifformer_ros" / "models" / "pointdifformer.pt2"
-LARGE_SCANS = ROOT / "config" / "fastdds_large_scans.xml"
 N_SCANS = 12
 BASE_TO_LIDAR = [0.8, 0.0, 1.6, 0.0, 0.0, 0.0871557, 0.9961947]  # 1.6 m up, yawed 10 degrees
 NODE = "/pointdifformer"
@@ -169,8 +168,8 @@ def node(tmp_path_factory, model_path, model_points, recorder):
     proc.interrupt()
 
 
-def _play(bag: Path, *args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    result = subprocess.run([*cli_command(), "play", str(bag), *args], env={**subprocess_env(), **(env or {})},
+def _play(bag: Path, *args: str) -> subprocess.CompletedProcess:
+    result = subprocess.run([*cli_command(), "play", str(bag), *args], env=subprocess_env(),
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     return result
@@ -240,11 +239,11 @@ def test_live_equals_offline_with_a_reliable_publisher(node, recorder, sim_bag, 
 
 def test_best_effort_publisher_after_reset(node, recorder, sim_bag, offline):
     """Over best effort a ~330 KB scan is lost when the publisher's 512 KB shared-memory segment still
-    holds the one before (on a loaded host 3 of 30 plays lost scan 1): the player loads the shipped
-    Fast DDS profile, as the README tells a user to (0 of 30 lost)."""
+    holds the one before (on a loaded host 3 of 30 plays lost scan 1): play loads the package's Fast
+    DDS profile (0 of 30 lost)."""
     _reset(recorder)
     recorder.clear()
-    _play(sim_bag, "--qos", "best_effort", "--rate", "2", env={"FASTDDS_DEFAULT_PROFILES_FILE": str(LARGE_SCANS)})
+    _play(sim_bag, "--qos", "best_effort", "--rate", "2")
     msgs = _odometry(recorder, N_SCANS)
     _check_against_offline(msgs, offline)  # the reset restarted the chain at identity
 

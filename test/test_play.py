@@ -153,6 +153,42 @@ def test_play_ros1_bag_best_effort(tmp_path):
         np.testing.assert_array_equal(np.stack([cols["x"], cols["y"], cols["z"]], 1), points[k])
 
 
+def test_play_delivers_multi_megabyte_scans_over_best_effort(tmp_path):
+    """2 MB scans (a KITTI HDL-64E's size) at 10 Hz over best effort: every one arrives, because play loads
+    the package's Fast DDS profile (with Fast DDS's default 512 KB segment a KITTI bag lost 8 of 16)."""
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+
+    frames = [Frame(stamp=STAMP0 + 0.1 * k, points=scene_points(130_000, seed=k), pose=np.eye(4),
+                    intensity=np.zeros(130_000, np.float32)) for k in range(N_SCANS)]
+    path = tmp_path / "large"
+    write_bag(path, frames, progress=False)
+    recorder = Recorder()
+    try:
+        recorder.subscribe(PointCloud2, POINTS_TOPIC, qos_profile_sensor_data)
+        result = _play(path, "--qos", "best_effort", "--no-gt")
+        assert result.returncode == 0, result.stderr
+        assert "Fast DDS profile fastdds_large_scans.xml" in result.stderr
+        recorder.wait_for(lambda: len(recorder.got(POINTS_TOPIC)) == N_SCANS, 10)
+        got = recorder.got(POINTS_TOPIC)
+    finally:
+        recorder.close()
+    assert [stamp_ns(m) for m in got] == [round(f.stamp * 1e9) for f in frames]
+    assert len(got[0].data) >= 2_000_000
+
+
+def test_play_keeps_a_users_dds_profile(bag, tmp_path):
+    from pointdifformer_ros.ros.dds_profile import LARGE_SCANS_PROFILE
+
+    own = tmp_path / "own_profile.xml"
+    own.write_text(LARGE_SCANS_PROFILE.read_text())
+    env = dict(subprocess_env(), FASTDDS_DEFAULT_PROFILES_FILE=str(own))
+    result = subprocess.run([*cli_command(), "play", str(bag), "--wait", "0", "--rate", "10", "--no-gt"], env=env,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert f"published {N_SCANS} scans in" in result.stderr and "Fast DDS profile" not in result.stderr
+
+
 def test_play_without_subscriber_waits_then_publishes(bag):
     started = time.monotonic()
     result = _play(bag, "--wait", "0.5", "--rate", "10", "--no-gt")

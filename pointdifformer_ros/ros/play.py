@@ -6,7 +6,9 @@ For machines without ``ros2 bag``. Publishes the bag's only PointCloud2 topic (o
 ``--clock`` a /clock that follows the bag's record time, all at the recorded rate x ``--rate``.
 ROS 2 bags are published as the recorded CDR bytes (decoded only to check them); ROS 1 bags are
 decoded and copied field by field into rclpy messages. Unreadable or undecodable messages are
-skipped, reported and counted.
+skipped, reported and counted. Unless ``FASTDDS_DEFAULT_PROFILES_FILE`` or another RMW is set, the
+player loads the package's Fast DDS profile for large scans (dds_profile.py), so that multi-megabyte
+scans survive best effort.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC
+from pointdifformer_ros.ros.dds_profile import large_scans_profile
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.pointcloud2 import ns_to_stamp_parts
 
@@ -207,11 +210,12 @@ def run(args: argparse.Namespace) -> int:
                 fmt = getattr(getattr(c, "ext", None), "serialization_format", "cdr")
                 if fmt != "cdr":
                     raise UserError(f"topic {c.topic} in {args.bag} is serialized as {fmt!r}; only cdr is supported")
-        player = _Player(routes, args.qos, args.clock, reader.is2, reader)
+        with large_scans_profile() as profile:  # read when the player's participant starts
+            player = _Player(routes, args.qos, args.clock, reader.is2, reader)
         n_scans = reader.topics[scans.source].msgcount
         print(f"play: {n_scans} scans {scans.source} -> {scans.target} ({args.qos})"
               + (f", ground truth {gt.source}" if gt else "") + (", /clock" if args.clock else "")
-              + f" at {args.rate:g}x", file=sys.stderr)
+              + f" at {args.rate:g}x" + (f"; Fast DDS profile {profile.name}" if profile else ""), file=sys.stderr)
         if args.wait > 0 and not player.wait_for_subscriber(args.wait):
             print(f"play: no subscriber on {scans.target} after {args.wait:g} s; publishing anyway", file=sys.stderr)
         counts = {r.source: 0 for r in routes}
