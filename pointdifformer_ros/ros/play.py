@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC
-from pointdifformer_ros.ros.dds_profile import large_scans_profile
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.pointcloud2 import ns_to_stamp_parts
+from pointdifformer_ros.ros.dds_profile import large_scans_profile
 
 SETTLE_S = 0.3  # after a subscriber matches, let its side of discovery finish too
 ACK_WAIT_S = 1.0  # at the end, wait at most this long for reliable readers' acknowledgements
@@ -40,7 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"ground-truth topic to re-publish (default: {GROUND_TRUTH_TOPIC} when the bag has it)")
     parser.add_argument("--no-gt", action="store_true", help="do not publish ground truth")
     parser.add_argument("--qos", choices=("reliable", "best_effort"), default="reliable",
-                        help="reliability of the scan publisher (default reliable)")
+                        help="reliability of the scan publisher (default reliable). Multi-megabyte scans over best "
+                             "effort need the package's Fast DDS profile, which play loads unless "
+                             "FASTDDS_DEFAULT_PROFILES_FILE is set")
     parser.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl-C")
     parser.add_argument("--wait", type=float, default=5.0, metavar="S",
                         help="wait up to S seconds for a subscriber to the scans before starting (default 5)")
