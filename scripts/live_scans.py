@@ -31,7 +31,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from pointdifformer_ros.errors import UserError
-from pointdifformer_ros.odometry.config import DEFAULT_VELOCITY_STEP_GAP, LIVE_RECOVERY_TIME_LIMIT
+from pointdifformer_ros.odometry.config import DEFAULT_VELOCITY_STEP_GAP, LIVE_RECOVERY_TIME_LIMIT, PipelineConfig
 
 DIAGNOSTICS = ("scans_received", "scans_published", "scans_dropped", "map_restarts", "resets", "recoveries",
                "recoveries_cut")
@@ -83,8 +83,6 @@ def frames_at(bag: str, trajectory: str) -> tuple[list, np.ndarray]:
 
 
 def replay(bag: str, trajectory: str) -> None:
-    from pointdifformer_ros.odometry.pipeline import PipelineConfig
-
     frames, _ = frames_at(bag, trajectory)
     _run(iter(frames), frames[0], lambda pre: PipelineConfig(preprocess=pre, recovery_time_limit=0.0))
 
@@ -107,13 +105,12 @@ def arrivals(frames: list, rate: float) -> Iterator:
 
 
 def emulate(bag: str, rate: float, limit: float, velocity_step_gap: float, out: str | None) -> None:
-    from pointdifformer_ros.odometry.pipeline import PipelineConfig
-
     from pointdifformer_ros.datasets import open_sequence
 
     frames = list(open_sequence(bag))
     if not frames:
         raise UserError(f"{bag}: no scans")
+
     def config(preprocess: object) -> PipelineConfig:
         checked = PipelineConfig(preprocess=preprocess, recovery_time_limit=limit, velocity_step_gap=velocity_step_gap)
         # the limit is wall time on the emulated host: R times less here, where everything runs R times faster

@@ -266,17 +266,16 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--samplings must be in [1, {MAX_SAMPLINGS}], got {args.samplings}")
     if not 1 <= args.model_passes <= MAX_PASSES:
         raise UserError(f"--model-passes must be in [1, {MAX_PASSES}], got {args.model_passes}")
-    config = replay_pipeline_config(None, args.seed, args.samplings, args.refinement, args.initial_guess,
-                                    args.model_passes, args.recovery_fit, args.recovery_yaws, args.recovery_shift,
-                                    args.recovery_max_gap, args.recovery_time_limit, args.velocity_step_gap)
+    settings = dict(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess,
+                    model_passes=args.model_passes, recovery_fit=args.recovery_fit,
+                    recovery_yaws_deg=tuple(args.recovery_yaws), recovery_shift_m=args.recovery_shift,
+                    recovery_max_gap=args.recovery_max_gap, recovery_time_limit=args.recovery_time_limit,
+                    velocity_step_gap=args.velocity_step_gap)
+    config = replay_pipeline_config(None, args.seed, **settings)
     registrar, model_pre, model_info = (None, None, None)
     if MODEL_METHOD in names and config.uses_model:  # before the input: a missing model fails before a demo simulation
         registrar, model_pre, model_info = _load_model(args)
-        model_info.update(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess,
-                          model_passes=args.model_passes, recovery_fit=args.recovery_fit,
-                          recovery_yaws_deg=list(args.recovery_yaws), recovery_shift_m=args.recovery_shift,
-                          recovery_max_gap=args.recovery_max_gap, recovery_time_limit=args.recovery_time_limit,
-                          velocity_step_gap=args.velocity_step_gap)
+        model_info.update(settings, recovery_yaws_deg=list(args.recovery_yaws))
     factory, input_info = _open_input(args)
     reader = factory()
     cuda = (args.device if registrar is None else registrar.device).startswith("cuda")

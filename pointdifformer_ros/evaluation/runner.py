@@ -10,7 +10,7 @@ import dataclasses
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Protocol
+from typing import Any, Callable, Iterable, Protocol
 
 import numpy as np
 
@@ -89,23 +89,11 @@ class ScanToMapMethod:
 
 
 def replay_pipeline_config(preprocess: PreprocessConfig | None = None, seed: int = 0,
-                           samplings: int = PipelineConfig.samplings, refinement: str = PipelineConfig.refinement,
-                           initial_guess: str = PipelineConfig.initial_guess,
-                           model_passes: int = PipelineConfig.model_passes,
-                           recovery_fit: float = PipelineConfig.recovery_fit,
-                           recovery_yaws_deg: tuple[float, ...] = PipelineConfig.recovery_yaws_deg,
-                           recovery_shift_m: float = PipelineConfig.recovery_shift_m,
-                           recovery_max_gap: float = PipelineConfig.recovery_max_gap,
-                           recovery_time_limit: float = PipelineConfig.recovery_time_limit,
-                           velocity_step_gap: float = PipelineConfig.velocity_step_gap) -> PipelineConfig:
+                           **settings: Any) -> PipelineConfig:
     """Offline replay never resets the chain: scans come in order, a gap is not a reason to lose
-    track (a skipped scan simply makes the next pair span two frames)."""
-    return PipelineConfig(preprocess=preprocess or PreprocessConfig(), seed=seed, samplings=samplings,
-                          max_time_gap=0.0, reset_on_backwards=False, refinement=refinement,
-                          initial_guess=initial_guess, model_passes=model_passes, recovery_fit=recovery_fit,
-                          recovery_yaws_deg=tuple(recovery_yaws_deg), recovery_shift_m=recovery_shift_m,
-                          recovery_max_gap=recovery_max_gap, recovery_time_limit=recovery_time_limit,
-                          velocity_step_gap=velocity_step_gap)
+    track (a skipped scan simply makes the next pair span two frames). ``settings``: other PipelineConfig fields."""
+    return PipelineConfig(preprocess=preprocess or PreprocessConfig(), seed=seed, max_time_gap=0.0,
+                          reset_on_backwards=False, **settings)
 
 
 @dataclass

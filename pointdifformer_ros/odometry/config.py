@@ -94,14 +94,11 @@ class PipelineConfig:
                             f"got {list(self.recovery_yaws_deg)}")
         if not 0.0 <= self.recovery_fit <= 1.0:  # also rejects NaN
             raise UserError(f"recovery_fit must be in [0, 1] (0: no recovery), got {self.recovery_fit}")
-        if not 0.0 <= self.recovery_max_gap <= MAX_GAP:
-            raise UserError(f"recovery_max_gap must be in [0, {MAX_GAP:g}] s (0: any gap), "
-                            f"got {self.recovery_max_gap}")
-        if not 0.0 <= self.velocity_step_gap <= MAX_GAP:
-            raise UserError(f"velocity_step_gap must be in [0, {MAX_GAP:g}] s (0: never), got {self.velocity_step_gap}")
-        if not 0.0 <= self.recovery_time_limit <= MAX_GAP:
-            raise UserError(f"recovery_time_limit must be in [0, {MAX_GAP:g}] s (0: no limit), "
-                            f"got {self.recovery_time_limit}")
+        for name, zero in (("recovery_max_gap", "any gap"), ("velocity_step_gap", "never"),
+                           ("recovery_time_limit", "no limit")):
+            value = getattr(self, name)
+            if not 0.0 <= value <= MAX_GAP:  # also rejects NaN
+                raise UserError(f"{name} must be in [0, {MAX_GAP:g}] s (0: {zero}), got {value}")
         if not 0.0 <= self.recovery_shift_m <= MAX_RECOVERY_SHIFT_M:
             raise UserError(f"recovery_shift_m must be in [0, {MAX_RECOVERY_SHIFT_M:g}] m (0: no shifted starts), "
                             f"got {self.recovery_shift_m}")

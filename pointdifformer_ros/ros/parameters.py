@@ -154,7 +154,8 @@ class _Settings:
                               refinement=self.refinement, initial_guess=self.initial_guess,
                               model_process=self.model_process, model_threads=self.model_threads,
                               model_register_threads=self.model_register_threads, model_passes=self.model_passes,
-                              velocity_step_gap=self.velocity_step_gap, recovery_fit=self.recovery_fit, recovery_max_gap=self.recovery_max_gap,
+                              velocity_step_gap=self.velocity_step_gap, recovery_fit=self.recovery_fit,
+                              recovery_max_gap=self.recovery_max_gap,
                               recovery_yaws_deg=self.recovery_yaws_deg,
                               recovery_shift_m=self.recovery_shift_m, recovery_time_limit=self.recovery_time_limit)
 
