@@ -27,7 +27,7 @@ def test_bench_json(tmp_path, capsys):
         assert row["ms_per_scan"] > 0 and row["cpu_ms_per_scan"] > 0 and row["peak_rss_mb"] > 0
         assert set(row["stages_ms"]) == {"preprocess", "hks", "encode_network", "register"}
         assert {"backbone", "attention", "correspondence", "svd"} <= set(row["split_ms"])
-        assert row["repeats"] == 2 and row["threads"] == 1 and row["precision"] in ("float32", "bfloat16")
+        assert row["repeats"] == 2 and row["threads"] == 1 and row["precision"] in ("float32", "bfloat16", "int8")
     assert trained["precision"] == "float32"  # the only programs that file has
 
 

@@ -20,6 +20,7 @@ from pointdifformer_ros.model.checkpoint import save_checkpoint
 from pointdifformer_ros.model.config import ModelConfig
 from pointdifformer_ros.model.export import export_model, with_precision
 from pointdifformer_ros.model.hks import heat_kernel_signature
+from pointdifformer_ros.model.int8 import int8_supported
 from pointdifformer_ros.model.loss import PointDifformerLoss
 from pointdifformer_ros.model.pointdifformer import PointDifformer
 from pointdifformer_ros.model.worker import ModelProcess
@@ -74,7 +75,7 @@ def _assert_parity(model: PointDifformer, registrar, src: np.ndarray, ref: np.nd
 def test_parity_on_random_scans(exported):
     model, path = exported
     registrar = _fp32(path)
-    assert registrar.precision == "float32" and registrar.metadata["precisions"] == ["float32", "bfloat16"]
+    assert registrar.precision == "float32" and registrar.metadata["precisions"] == ["float32", "bfloat16", "int8"]
     assert registrar.num_points == N and registrar.metadata["training"] == {"pairs": 3}
     assert registrar.metadata["config"]["num_points"] == N and registrar.metadata["k"] == model.config.k
     for seed in range(3):
@@ -89,7 +90,7 @@ def test_bfloat16_programs_match_bfloat16_eager(exported):
     registrar = runtime.load_registrar(path, precision="bfloat16")
     assert registrar.precision == "bfloat16"
     auto = runtime.load_registrar(path)
-    assert auto.precision == ("bfloat16" if cpu_has_bf16() else "float32")
+    assert auto.precision == ("bfloat16" if cpu_has_bf16() else "int8" if int8_supported() else "float32")
     eager = with_precision(model, "bfloat16")
     assert next(model.self_attention.parameters()).dtype == torch.float32  # the original is untouched
     src = _scan(4)
@@ -116,7 +117,8 @@ def test_artifact_stores_each_weight_once(exported, tmp_path):
         payloads = [i for i in infos if "/data/weights/weight_" in i.filename]
         blobs = [zf.read(i) for i in payloads]
     assert len(set(blobs)) == len(blobs)
-    # all four programs resolve to one float32 copy of the state dict (bf16 programs cast in-graph);
+    # all six programs resolve to one float32 copy of the state dict (bf16 programs cast in-graph, int8
+    # ones quantise at load);
     # equal tensors (fresh LayerNorm weights, zero biases) are stored once too
     state = {(t.dtype, t.contiguous().numpy().tobytes()) for t in model.state_dict().values()}
     assert sorted(blobs) == sorted(data for _, data in state)
@@ -158,7 +160,8 @@ def test_export_cli_and_bad_checkpoint(tmp_path, capsys):
     ckpt = save_checkpoint(tmp_path / "c.pt", PointDifformer(cfg), PointDifformerLoss(cfg), epoch=2,
                            extra={"data": "sim"})
     out = tmp_path / "m.pt2"
-    assert cli_main(["export", "--checkpoint", str(ckpt), "--out", str(out), "--num-points", "96", "--no-bfloat16"]) == 0
+    assert cli_main(["export", "--checkpoint", str(ckpt), "--out", str(out), "--num-points", "96", "--no-bfloat16",
+                     "--no-int8"]) == 0
     meta = read_metadata(out)
     assert meta["num_points"] == 96 and meta["training"]["epoch"] == 2 and meta["training"]["data"] == "sim"
     assert meta["precisions"] == ["float32"]

@@ -129,7 +129,7 @@ def test_model_threads_must_be_a_positive_integer():
     (3, "cpu", "float32", 512, 3), (1, "cpu", "float32", 512, 1),
     (0, "cpu", "float32", 512, 2),  # the model is the slow side: its second core is free while it registers
     (0, "cpu", "float32", 256, 1),  # the model finishes first: a second thread would slow the refinement
-    (0, "cpu", "bfloat16", 512, 1), (0, "cuda", "float32", 512, 1)])
+    (0, "cpu", "int8", 512, 2), (0, "cpu", "bfloat16", 512, 1), (0, "cuda", "float32", 512, 1)])
 def test_auto_registration_threads_follow_the_side_that_waits(configured, device, precision, points, expected,
                                                               monkeypatch):
     monkeypatch.setattr("os.cpu_count", lambda: 2)

@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from pointdifformer_ros.evaluation import metrics
+from pointdifformer_ros.model.artifact import cpu_has_bf16, read_metadata
+from pointdifformer_ros.model.int8 import int8_supported
 from pointdifformer_ros.model.runtime import load_registrar, shipped_model_path
 from pointdifformer_ros.model.diagnostics import reversal_loop_cm, shift_response
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
@@ -28,34 +30,47 @@ MOTION_FRACTION_MAX = 0.6
 pytestmark = pytest.mark.skipif(not shipped_model_path().is_file(), reason="no shipped model in this checkout")
 
 
+def _runnable() -> list[str]:
+    """The shipped file's precisions this machine runs: each is held to the same bars."""
+    if not shipped_model_path().is_file():
+        return ["float32"]
+    runs = {"float32": True, "bfloat16": cpu_has_bf16(), "int8": int8_supported()}
+    return [p for p in read_metadata(shipped_model_path())["precisions"] if runs.get(p)]
+
+
+@pytest.fixture(scope="module", params=_runnable())
+def precision(request):
+    return request.param
+
+
 @pytest.fixture(scope="module")
 def frames():
     return list(simulate_sequence(SimConfig(preset="urban", sensor="hdl64", frames=21, seed=9500)))
 
 
 @pytest.fixture(scope="module")
-def run(frames):
-    pipeline = OdometryPipeline(load_registrar(), PipelineConfig(refinement="none"))  # the model alone
+def run(frames, precision):
+    pipeline = OdometryPipeline(load_registrar(precision=precision), PipelineConfig(refinement="none"))  # the model alone
     est = np.stack([pipeline.process(f.stamp, f.points).pose for f in frames])
     gt = np.stack([f.pose for f in frames])
     return gt, est
 
 
-def test_errors_are_a_small_fraction_of_the_motion(run):
+def test_errors_are_a_small_fraction_of_the_motion(run, precision):
     gt, est = run
     result = metrics.evaluate(gt, est)
     motion_cm = 100 * np.sqrt(np.mean(np.sum(metrics.relative_motions(gt)[:, :3, 3] ** 2, axis=1)))
     assert motion_cm > 50  # the vehicle really moves
-    print(f"RTE RMSE {result['rte_norm_rmse_cm']:.1f} cm = {result['rte_norm_rmse_cm'] / motion_cm:.2f} of the motion, "
+    print(f"{precision}: RTE RMSE {result['rte_norm_rmse_cm']:.1f} cm = {result['rte_norm_rmse_cm'] / motion_cm:.2f} of the motion, "
           f"rotation RMSE {result['rre_rmse_deg']:.3f} deg")
     assert result["rte_norm_rmse_cm"] < MOTION_FRACTION_MAX * motion_cm, (result["rte_norm_rmse_cm"], motion_cm)
     assert result["rre_rmse_deg"] < 0.5 and result["rr_5deg_2m"] == 1.0
 
 
-def test_it_registers_rather_than_guessing(frames):
-    registrar = load_registrar()
+def test_it_registers_rather_than_guessing(frames, precision):
+    registrar = load_registrar(precision=precision)
     scans = [f.points for f in frames[:8]]
     response, loop_cm = shift_response(registrar, scans), float(np.median(reversal_loop_cm(registrar, scans)))
-    print(f"shift response {response:.2f}, reversal loop median {loop_cm:.0f} cm")
+    print(f"{precision}: shift response {response:.2f}, reversal loop median {loop_cm:.0f} cm")
     assert response > SHIFT_RESPONSE_MIN
     assert loop_cm < LOOP_MEDIAN_MAX_CM

@@ -331,6 +331,14 @@ def test_validate_only_scores_given_weights_and_trains_nothing(data_root, tmp_pa
     assert again.val["rte_norm_rmse_cm"] == pytest.approx(run.val["rte_norm_rmse_cm"], rel=1e-6)
     written = json.loads((tmp_path / "v_only" / "val" / "step_0000002.json").read_text())
     assert written["weights"] == str(ckpt) and not (tmp_path / "v_only" / "checkpoints" / "last.pt").exists()
+    assert written["precision"] == "float32"
+    # the int8 programs' arithmetic (model/int8.py): close to float32's, not the same
+    fast = train(cfg, RunOptions(out=tmp_path / "v_int8", resume=ckpt, device="cpu", progress=False,
+                                 validate_only=True, val_precision="int8"))
+    assert fast.val["rte_norm_rmse_cm"] != again.val["rte_norm_rmse_cm"]
+    assert fast.val["rte_norm_rmse_cm"] == pytest.approx(again.val["rte_norm_rmse_cm"], rel=0.25)
+    assert json.loads((tmp_path / "v_int8" / "val" / "step_0000002.json").read_text())["precision"] == "int8"
     config = tmp_path / "c.yaml"
     config.write_text(json.dumps(raw))
     assert cli_main(["train", "--config", str(config), "--out", str(tmp_path / "x"), "--validate-only"]) == 2
+    assert cli_main(["train", "--config", str(config), "--out", str(tmp_path / "x"), "--val-precision", "int8"]) == 2

@@ -225,8 +225,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch intra-op threads")
     parser.add_argument("--repeats", type=int, default=20, help="timed scans per configuration")
     parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--precision", choices=["auto", "float32", "bfloat16"], default="auto",
-                        help="programs to run (auto: bfloat16 attention if the CPU has bf16 units and the model has them)")
+    parser.add_argument("--precision", choices=["auto", "float32", "bfloat16", "int8"], default="auto",
+                        help="programs to run (auto: bfloat16 attention if the CPU has bf16 units, else int8 "
+                             "linear layers, when the model has them)")
     parser.add_argument("--scans", default=None, help="directory of KITTI .bin scans (default: synthetic scans)")
     parser.add_argument("--hks", action="store_true", help="also compare HKS eigen-solver routes (ms, error)")
     parser.add_argument("--pipeline", action="store_true",

@@ -3,8 +3,10 @@ and a JSON metadata record (N, K, config, versions, training data summary).
 
 The float32 pair ("encode", "register") is always present and exact; a second pair
 ("encode_bfloat16", "register_bfloat16") runs the attention blocks in bfloat16, ~3x faster on CPUs
-with AMX/AVX512-BF16. ``precision="auto"`` picks it on such CPUs. All four programs use the same
-float32 parameters, and the file stores each distinct payload once (~1 x the state dict, plus the
+with AMX/AVX512-BF16, and a third ("encode_int8", "register_int8") their linear layers in dynamic int8
+(model/int8.py), ~2.5x faster products on CPUs without bf16 units. ``precision="auto"`` picks
+bfloat16 on CPUs with bf16 units, else int8 where torch has the x86 int8 kernels. All programs use the
+same float32 parameters, and the file stores each distinct payload once (~1 x the state dict, plus the
 graphs); its top folder is always ARCHIVE_ROOT, so an export is byte-for-byte reproducible.
 
 Loading never unpickles: before ``load_pt2`` runs, the archive is opened as a plain zip and rejected
@@ -28,9 +30,10 @@ import torch
 from torch.export import ExportedProgram
 
 from pointdifformer_ros.errors import UserError
+from pointdifformer_ros.model.int8 import int8_supported  # also registers the int8 programs' op
 
 FORMAT = "pointdifformer-model-1"
-PRECISIONS = ("float32", "bfloat16")
+PRECISIONS = ("float32", "bfloat16", "int8")
 METADATA_FILE = "metadata.json"
 ARCHIVE_ROOT = "pointdifformer"  # the zip's top folder
 PAYLOAD_DIRS = ("data/weights/", "data/constants/")
@@ -74,7 +77,8 @@ def write_artifact(path: str | Path, programs: dict[str, tuple[ExportedProgram, 
     if path.suffix != ".pt2":
         raise UserError(f"model file {path}: the name must end in .pt2")
     if "float32" not in programs or not set(programs) <= set(PRECISIONS):
-        raise ValueError(f"write_artifact: need float32 programs, optional bfloat16; got {sorted(programs)}")
+        raise ValueError(f"write_artifact: need float32 programs, optional {', '.join(PRECISIONS[1:])}; "
+                         f"got {sorted(programs)}")
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {"format": FORMAT, "encode_outputs": list(ENCODE_OUTPUTS), "register_outputs": list(REGISTER_OUTPUTS),
             "precisions": [p for p in PRECISIONS if p in programs], **metadata}
@@ -201,7 +205,13 @@ def choose_precision(meta: dict[str, Any], path: Path, device: str, precision: s
     """The precision to run (see :func:`load_artifact`); UserError when the file lacks it."""
     available = meta.get("precisions", ["float32"])
     if precision == "auto":
-        precision = "bfloat16" if "bfloat16" in available and device == "cpu" and cpu_has_bf16() else "float32"
+        precision = "float32"
+        if device == "cpu" and "bfloat16" in available and cpu_has_bf16():
+            precision = "bfloat16"
+        elif device == "cpu" and "int8" in available and int8_supported():
+            precision = "int8"
+    if precision == "int8" and device != "cpu":
+        raise UserError(f"model file {path}: int8 programs run on the CPU only (device {device})")
     if precision not in available:
         raise UserError(f"model file {path}: has no {precision} programs (has {', '.join(available)})")
     return precision
@@ -210,7 +220,8 @@ def choose_precision(meta: dict[str, Any], path: Path, device: str, precision: s
 def load_artifact(path: str | Path, device: str = "cpu", precision: str = "auto") -> ModelArtifact:
     """Validate, then load the programs of ``precision`` as callables on ``device`` ("cpu" or "cuda").
 
-    precision "auto": bfloat16 when the file has it, the device is the CPU and the CPU has bf16 units.
+    precision "auto" on the CPU: bfloat16 when the file has it and the CPU has bf16 units, else int8 when
+    the file has it and torch has the x86 int8 kernels, else float32; float32 on CUDA.
     Only that precision's two programs are deserialised (torch's JSON decoding is most of a load).
     """
     from torch.export.pt2_archive._package import load_pt2

@@ -20,6 +20,8 @@ import pointdifformer_ros
 from pointdifformer_ros.atomic import jsonable
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.model.artifact import write_artifact
+from pointdifformer_ros.model.config import ModelConfig
+from pointdifformer_ros.model.int8 import quantize_linears
 from pointdifformer_ros.model.pointdifformer import PointDifformer
 
 
@@ -53,17 +55,21 @@ def example_inputs(model: PointDifformer, num_points: int, seed: int = 0) -> tup
     return torch.from_numpy(pts), torch.from_numpy(hks)
 
 
-PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}
+PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16, "int8": None}
+# The blocks whose linear layers the int8 programs quantise: the attention and its FFNs (their linear layers
+# are about two thirds of the FLOPs). The backbone, the correspondence logits and weights, and the SVD stay float32.
+INT8_BLOCKS = ("self_attention", "cross_attention")
 
 
 def export_model(model: PointDifformer, out: str | Path, num_points: int | None = None,
                  training: dict[str, Any] | None = None, weights: str = "trained",
-                 precisions: tuple[str, ...] = ("float32", "bfloat16")) -> Path:
+                 precisions: tuple[str, ...] = tuple(PRECISIONS)) -> Path:
     """Export ``model`` to ``out`` (the caller's model is not modified); returns the path written.
 
     float32 programs are always written; "bfloat16" adds a pair running the attention blocks and the
     feature flow under bf16 autocast (see PointDifformer.attention_dtype), which the runtime picks on
-    CPUs with bf16 units.
+    CPUs with bf16 units; "int8" a pair running the attention blocks' linear layers in dynamic int8
+    (model/int8.py), picked on other CPUs.
     """
     unknown = set(precisions) - set(PRECISIONS)
     if unknown:
@@ -102,7 +108,7 @@ def with_precision(model: PointDifformer, precision: str) -> PointDifformer:
     """
     model = copy.deepcopy(model).eval()
     model.attention_dtype = PRECISIONS[precision]
-    return model
+    return quantize_linears(model, INT8_BLOCKS) if precision == "int8" else model
 
 
 def _export_programs(model: PointDifformer, n: int) -> tuple[torch.export.ExportedProgram, torch.export.ExportedProgram]:
@@ -117,24 +123,51 @@ def _export_programs(model: PointDifformer, n: int) -> tuple[torch.export.Export
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, type=Path, help="training checkpoint (.pt)")
+    parser.add_argument("--checkpoint", required=True, type=Path,
+                        help="training checkpoint (.pt), or an exported model (.pt2) to export again")
     parser.add_argument("--out", required=True, type=Path, help="model artifact to write (.pt2)")
     parser.add_argument("--num-points", type=int, default=None,
                         help="N the artifact is specialised to (default: the checkpoint's config)")
     parser.add_argument("--no-bfloat16", action="store_true",
-                        help="write only the float32 programs (default: also a bfloat16-attention pair, "
-                             "~3x faster attention on CPUs with AMX/AVX512-BF16, picked there at load time)")
+                        help="leave out the bfloat16-attention programs (~3x faster attention on CPUs with "
+                             "AMX/AVX512-BF16, picked there at load time)")
+    parser.add_argument("--no-int8", action="store_true",
+                        help="leave out the int8 programs (the attention's linear layers in dynamic int8, "
+                             "~2.5x faster products on CPUs without bf16 units, picked there at load time)")
+
+
+def artifact_weights(path: str | Path) -> dict[str, Any]:
+    """The network weights and metadata of an exported model (validated and loaded by model.artifact,
+    no unpickling): {"config", "model" (state dict), "metadata"}. Its encode program holds every network
+    weight and BatchNorm statistic."""
+    from pointdifformer_ros.model.artifact import load_artifact
+
+    artifact = load_artifact(path, precision="float32")
+    prefix = "model."
+    state = {k[len(prefix):]: v.detach().clone() for k, v in artifact.encode.state_dict().items()
+             if k.startswith(prefix)}
+    return {"config": artifact.metadata["config"], "model": state, "metadata": artifact.metadata}
 
 
 def run(args: argparse.Namespace) -> int:
     from pointdifformer_ros.model.checkpoint import build_from_checkpoint, load_checkpoint
 
-    ckpt = load_checkpoint(args.checkpoint)
-    model, _ = build_from_checkpoint(ckpt)
-    training = jsonable({"checkpoint": Path(args.checkpoint).name, "epoch": ckpt.get("epoch"),
-                           "step": ckpt.get("step"), **(ckpt.get("extra") or {})}, unknown="drop")
-    precisions = ("float32",) if args.no_bfloat16 else ("float32", "bfloat16")
-    path = export_model(model, args.out, args.num_points, training=training, precisions=precisions)
+    if args.checkpoint.suffix == ".pt2":  # re-export a model, e.g. to add the int8 programs to an older file
+        found = artifact_weights(args.checkpoint)
+        model = PointDifformer(ModelConfig.from_dict(found["config"]))
+        model.load_state_dict(found["model"])
+        training, weights = found["metadata"].get("training", {}), found["metadata"].get("weights", "trained")
+    else:
+        ckpt = load_checkpoint(args.checkpoint)
+        model, _ = build_from_checkpoint(ckpt)
+        training = jsonable({"checkpoint": Path(args.checkpoint).name, "epoch": ckpt.get("epoch"),
+                             "step": ckpt.get("step"), **(ckpt.get("extra") or {})}, unknown="drop")
+        weights = "trained"
+    left_out = {"bfloat16"} if args.no_bfloat16 else set()
+    left_out |= {"int8"} if args.no_int8 else set()
+    precisions = tuple(p for p in PRECISIONS if p not in left_out)
+    path = export_model(model.eval(), args.out, args.num_points, training=training, weights=weights,
+                        precisions=precisions)
     print(f"wrote {path} (N={args.num_points or model.config.num_points}, programs {'+'.join(precisions)}, "
           f"{path.stat().st_size / 1e6:.1f} MB)")
     return 0

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.model.artifact import choose_precision, load_artifact, read_metadata
+from pointdifformer_ros.model.artifact import PRECISIONS, choose_precision, load_artifact, read_metadata
 from pointdifformer_ros.model.config import HKSConfig
 from pointdifformer_ros.model.hks import heat_kernel_signature
 from pointdifformer_ros.preprocess import PreprocessConfig
@@ -137,12 +137,13 @@ def load_registrar(path: str | Path | None = None, device: str = "cpu", precisio
                    load: bool = True) -> ModelRegistrar:
     """A Registrar for the artifact at ``path`` (None: the shipped model).
 
-    device: "cpu", "cuda" or "auto". precision: "auto" (bfloat16 attention on CPUs with bf16 units when
-    the file has it, else float32), "float32" (exact) or "bfloat16". load False: the programs load
+    device: "cpu", "cuda" or "auto". precision: "auto" (on the CPU bfloat16 attention where the CPU has
+    bf16 units, else int8 linear layers, when the file has them; else float32), "float32" (exact),
+    "bfloat16" or "int8". load False: the programs load
     on first use (the pipeline loads them unless its model runs in a model process).
     """
-    if precision not in ("auto", "float32", "bfloat16"):
-        raise UserError(f"precision {precision!r}: expected auto, float32 or bfloat16")
+    if precision not in ("auto", *PRECISIONS):
+        raise UserError(f"precision {precision!r}: expected auto, {', '.join(PRECISIONS)}")
     if path is None:
         path = shipped_model_path()
         if not path.is_file():

@@ -113,14 +113,14 @@ SLOW_MODEL_POINTS = 512
 
 def register_threads(configured: int, device: str, precision: str, num_points: int) -> int:
     """The model process's registration threads: ``configured``, or for 0 two where the refinement waits
-    for the model (float32 attention on a CPU with two cores or more, at least SLOW_MODEL_POINTS points),
+    for the model (float32 or int8 attention on a CPU with two cores or more, at least SLOW_MODEL_POINTS points),
     else one. Measured on a 2-core AVX2 CPU (scripts/pipeline_rounds.py; README, Speed): at 512 points two
     took the registration from 45-48 to 30 ms and the pipeline from ~138 to ~125 ms a scan; at 256 points
     two made it 100-103 ms against 86-91 with one; with bf16 attention on a 2-core AVX-512 CPU two slowed
     it too (1.71-1.80x -> 2.04-2.19x KISS-ICP)."""
     if configured:
         return configured
-    slow = device == "cpu" and precision == "float32" and num_points >= SLOW_MODEL_POINTS
+    slow = device == "cpu" and precision in ("float32", "int8") and num_points >= SLOW_MODEL_POINTS
     return 2 if slow and (os.cpu_count() or 1) >= 2 else 1
 
 

@@ -64,6 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override train.val_passes: model passes per validation pair (as model_passes)")
     parser.add_argument("--validate-only", action="store_true",
                         help="validate the --init or --resume weights on data.val (RUN/val/step_*.json), train nothing")
+    parser.add_argument("--val-precision", choices=("float32", "int8"), default="float32",
+                        help="with --validate-only: int8 runs the attention's linear layers as the int8 programs do")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -86,7 +88,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--init {args.init}: no such checkpoint")
     opts = RunOptions(out=args.out, resume=args.resume, device=args.device, threads=args.threads,
                       progress=not args.no_progress, prepare_only=args.prepare_only, init=args.init,
-                      stop_after=args.stop_after, validate_only=args.validate_only)
+                      stop_after=args.stop_after, validate_only=args.validate_only, val_precision=args.val_precision)
+    if args.val_precision != "float32" and not args.validate_only:
+        raise UserError("--val-precision needs --validate-only (training runs in float32)")
     if args.validate_only and args.init is None and args.resume is None:
         raise UserError("--validate-only needs the weights: --init MODEL_OR_CHECKPOINT or --resume CHECKPOINT")
     result = train(cfg, opts)

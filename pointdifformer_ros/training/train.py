@@ -62,6 +62,7 @@ class RunOptions:
     init: Path | None = None  # start from these weights, a checkpoint or a .pt2 model (not a resume: step 0)
     stop_after: int | None = None  # end the run at this step; the schedule still spans max_steps
     validate_only: bool = False  # validate the --init or --resume weights, write RUN/val/, train nothing
+    val_precision: str = "float32"  # validate_only: "int8" runs the int8 programs' linear layers (model/int8.py)
 
 
 @dataclass
@@ -225,18 +226,15 @@ def _check_init_config(ckpt: dict[str, Any], mcfg: Any, path: Path) -> None:
 def load_init_weights(path: Path) -> dict[str, Any]:
     """Weights to start a run from: a checkpoint, or an exported model (``.pt2``, e.g. the shipped one).
 
-    A ``.pt2`` is validated and loaded by ``model.artifact`` (no unpickling); its encode program holds
-    every network weight and BatchNorm statistic. It carries no loss weights ("loss" None: fresh ones).
+    A ``.pt2`` is read by ``model.export.artifact_weights`` (no unpickling). It carries no loss weights
+    ("loss" None: fresh ones).
     """
     if path.suffix != ".pt2":
         return load_checkpoint(path)
-    from pointdifformer_ros.model.artifact import load_artifact
+    from pointdifformer_ros.model.export import artifact_weights
 
-    artifact = load_artifact(path, precision="float32")
-    prefix = "model."
-    state = {k[len(prefix):]: v.detach().clone() for k, v in artifact.encode.state_dict().items()
-             if k.startswith(prefix)}
-    return {"config": artifact.metadata["config"], "model": state, "loss": None}
+    found = artifact_weights(path)
+    return {"config": found["config"], "model": found["model"], "loss": None}
 
 
 def load_training_checkpoint(path: Path) -> dict[str, Any]:
@@ -390,11 +388,17 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
     if opts.validate_only:
         if val_loader is None:
             raise UserError("--validate-only: the config has no data.val")
+        if opts.val_precision == "int8":
+            from pointdifformer_ros.model.export import INT8_BLOCKS
+            from pointdifformer_ros.model.int8 import quantize_linears
+
+            quantize_linears(module.model, INT8_BLOCKS)
         val = validate(module, val_loader, device, info, [s.name for s in val_seqs], pair_source,
                        progress=opts.progress and info.is_main, passes=t.val_passes)
         if info.is_main:
             atomic_write_json(out / "val" / f"step_{state['step']:07d}.json",
-                              {"step": state["step"], "weights": str(opts.init or opts.resume), **val})
+                              {"step": state["step"], "weights": str(opts.init or opts.resume),
+                               "precision": opts.val_precision, **val})
         return TrainResult(step=state["step"], epoch=state["epoch"], val=val, main=info.is_main)
     train_module: nn.Module = module
     if info.enabled:
