@@ -41,6 +41,9 @@ def test_packed_weights_follow_the_parameter():
         before = layer(x)
         lin.weight.mul_(2.0)  # changed in place: packed again
         assert torch.allclose(layer(x) - lin.bias, 2 * (before - lin.bias), rtol=0.05, atol=0.05)
+        doubled = layer(x)
+        lin.bias.add_(1.0)  # the bias too
+        assert torch.allclose(layer(x), doubled + 1.0, atol=1e-5)
     key = id(lin.weight)
     assert key in int8._packed
     del layer, lin

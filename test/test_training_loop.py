@@ -332,9 +332,12 @@ def test_validate_only_scores_given_weights_and_trains_nothing(data_root, tmp_pa
     written = json.loads((tmp_path / "v_only" / "val" / "step_0000002.json").read_text())
     assert written["weights"] == str(ckpt) and not (tmp_path / "v_only" / "checkpoints" / "last.pt").exists()
     assert written["precision"] == "float32"
-    # the int8 programs' arithmetic (model/int8.py): close to float32's, not the same
-    fast = train(cfg, RunOptions(out=tmp_path / "v_int8", resume=ckpt, device="cpu", progress=False,
-                                 validate_only=True, val_precision="int8"))
+    # the int8 programs' arithmetic (model/int8.py): close to float32's, not the same; and only the
+    # validation source is cached (a fresh cache: the training source is not simulated for nothing)
+    fresh = config_from_dict(_config(data_root, tmp_path / "fresh_cache"))
+    fast = train(fresh, RunOptions(out=tmp_path / "v_int8", resume=ckpt, device="cpu", progress=False,
+                                   validate_only=True, val_precision="int8"))
+    assert len(list((tmp_path / "fresh_cache").iterdir())) == 1
     assert fast.val["rte_norm_rmse_cm"] != again.val["rte_norm_rmse_cm"]
     assert fast.val["rte_norm_rmse_cm"] == pytest.approx(again.val["rte_norm_rmse_cm"], rel=0.25)
     assert json.loads((tmp_path / "v_int8" / "val" / "step_0000002.json").read_text())["precision"] == "int8"

@@ -20,24 +20,25 @@ import weakref
 import torch
 from torch import nn
 
-_packed: dict[int, tuple[int, object]] = {}  # id(weight) -> (its version when packed, packed weight)
+# id(weight) -> ((weight's version, id(bias), bias's version) when packed, packed weight and bias)
+_packed: dict[int, tuple[tuple[int, int, int], object]] = {}
 
 
 def _pack(weight: torch.Tensor, bias: torch.Tensor) -> object:
-    key = id(weight)
+    key, state = id(weight), (weight._version, id(bias), bias._version)
     entry = _packed.get(key)
-    if entry is not None and entry[0] == weight._version:
+    if entry is not None and entry[0] == state:
         return entry[1]
     w = weight.detach().float()
     scale = (w.abs().amax(dim=1).clamp_min(1e-12) / 127.0).double()
     zero = torch.zeros(w.shape[0], dtype=torch.long)
-    with warnings.catch_warnings():  # torch marks quantized tensors deprecated; int8_supported checks they work
+    with warnings.catch_warnings():  # torch marks quantized tensors deprecated (int8_supported: still there)
         warnings.simplefilter("ignore", UserWarning)
         qweight = torch.quantize_per_channel(w, scale, zero, 0, torch.qint8)
     packed = torch.ops.quantized.linear_prepack(qweight, bias.detach().float())
     if entry is None:
         weakref.finalize(weight, _packed.pop, key, None)
-    _packed[key] = (weight._version, packed)
+    _packed[key] = (state, packed)
     return packed
 
 

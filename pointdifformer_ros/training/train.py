@@ -251,7 +251,8 @@ def load_training_checkpoint(path: Path) -> dict[str, Any]:
 
 def prepare_sequences(cfg: TrainConfig, opts: RunOptions, mcfg: Any, pcfg: Any,
                       info: ddp.DistInfo) -> tuple[list[CachedSequence], list[CachedSequence]]:
-    """Build (rank 0) or wait for (other ranks) the caches of the train and val sources."""
+    """Build (rank 0) or wait for (other ranks) the caches of the train and val sources (with
+    ``validate_only`` the val sources only: simulating the training segments would be most of its time)."""
     root = Path(cfg.data.cache_dir) if cfg.data.cache_dir else opts.out / "cache"
     train_proc = ScanProcessor(pcfg, mcfg.hks, cfg.augment, cfg.data.variants, cfg.data.cache_seed)
     # validation: the clean seed-0 sampling, and a clean seed-1 one for synthetic-motion pairs
@@ -261,7 +262,8 @@ def prepare_sequences(cfg: TrainConfig, opts: RunOptions, mcfg: Any, pcfg: Any,
     def build(progress: bool) -> tuple[list[CachedSequence], list[CachedSequence]]:
         root.mkdir(parents=True, exist_ok=True)
         kw = dict(workers=cfg.data.cache_workers, progress=progress)
-        return ([build_cache(s, train_proc, root, **kw) for s in cfg.data.train],
+        train = [] if opts.validate_only else cfg.data.train
+        return ([build_cache(s, train_proc, root, **kw) for s in train],
                 [build_cache(s, val_proc, root, **kw) for s in cfg.data.val])
 
     if info.is_main:
@@ -340,7 +342,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
                      max_translation=d.max_pair_translation)
     sampler = EpochSampler(len(ds), t.batch_size, seed=cfg.seed, rank=info.rank, world_size=info.world_size)
     per_epoch = sampler.batches_per_epoch
-    if per_epoch == 0:
+    if per_epoch == 0 and not opts.validate_only:
         raise UserError(f"data: {len(ds)} training pairs are fewer than batch_size x processes "
                         f"({t.batch_size} x {info.world_size})")
     total = t.epochs * per_epoch if t.max_steps is None else t.max_steps  # max_steps wins over epochs
@@ -383,7 +385,7 @@ def _train(cfg: TrainConfig, opts: RunOptions, device: torch.device, info: ddp.D
         torch.set_rng_state(resume["extra"]["rng"]["torch"])
         if device.type == "cuda" and resume["extra"]["rng"]["cuda"]:
             torch.cuda.set_rng_state_all(resume["extra"]["rng"]["cuda"])
-        if state["batch"] >= per_epoch:  # the checkpoint closed an epoch
+        if per_epoch and state["batch"] >= per_epoch:  # the checkpoint closed an epoch
             state["epoch"], state["batch"] = state["epoch"] + 1, 0
     if opts.validate_only:
         if val_loader is None:
