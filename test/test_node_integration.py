@@ -218,7 +218,10 @@ def _check_against_offline(msgs: list, offline) -> None:
     np.testing.assert_allclose(matrix_from_pose_msg(msgs[0].pose.pose), np.eye(4), atol=1e-12)
 
 
-def test_live_equals_offline_with_a_reliable_publisher(node, recorder, sim_bag, offline):
+def test_live_equals_offline_with_a_reliable_publisher(node, recorder, sim_bag, offline, model_path):
+    from pointdifformer_ros.model.runtime import load_registrar
+
+    assert f"({load_registrar(model_path, load=False).precision} programs)" in node.log()  # the startup line says
     recorder.clear()
     _play(sim_bag, "--qos", "reliable", "--rate", "2")
     msgs = _odometry(recorder, N_SCANS)

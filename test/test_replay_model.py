@@ -58,6 +58,7 @@ def test_model_row_files_and_model_info(model_path, kitti_root, tmp_path):
     assert set(metrics.METRIC_KEYS) <= set(m) and m["frames"] + m["skipped"] == 6
     reg = load_registrar(model_path, load=False)
     assert doc["model"]["path"] == str(reg.path) and doc["model"]["device"] == "cpu"
+    assert doc["model"]["precision"] == reg.precision
     assert doc["model"]["preprocess"]["num_points"] == reg.num_points
     assert doc["model"]["metadata"]["num_points"] == reg.num_points
     assert (out / "trajectory_tum.txt").is_file() and (out / "trajectory_kitti.txt").is_file()

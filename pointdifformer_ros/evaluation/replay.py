@@ -246,6 +246,7 @@ def _load_model(args: argparse.Namespace
 
     registrar = load_registrar(args.model, args.device, load=False)  # the pipeline loads it where it runs
     info: dict[str, object] = {"path": str(registrar.path), "device": registrar.device,
+                               "precision": registrar.precision,
                                "preprocess": dataclasses.asdict(registrar.preprocess),
                                "metadata": registrar.metadata}
     return registrar, registrar.preprocess, info

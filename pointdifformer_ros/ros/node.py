@@ -148,7 +148,7 @@ class OdometryNode(Node):
             raise
         except Exception as exc:  # a broken install or file: still one line, not a traceback
             raise UserError(f"cannot load model {s.model_path or '(shipped)'}: {type(exc).__name__}: {exc}") from None
-        return registrar, s.model_path or "the shipped model"
+        return registrar, f"{s.model_path or 'the shipped model'} ({registrar.precision} programs)"
 
     # -- callbacks (executor thread): never block
 
