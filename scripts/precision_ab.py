@@ -43,9 +43,11 @@ def chain_times(model: str | None, scans: list[np.ndarray], precisions: list[str
 
 
 def _read(path: Path) -> np.ndarray:
+    from pointdifformer_ros.datasets.kitti import read_bin
+
     if path.suffix == ".npy":
         return np.load(path, allow_pickle=False)[:, :3].astype(np.float32)
-    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3]
+    return read_bin(path, 4)[:, :3]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    try:
+    try:  # a truncated .bin is a one-line error too (read_bin)
         times = chain_times(args.model, [_read(f) for f in files], args.precisions.split(","), args.rounds)
     except (UserError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
