@@ -42,8 +42,12 @@ def rotation_from_quaternion(xyzw: np.ndarray) -> np.ndarray:
 
 
 def skew(v: np.ndarray) -> np.ndarray:
-    """3x3 cross-product matrix of a 3-vector."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    """Cross-product matrices: (..., 3) -> (..., 3, 3)."""
+    v = np.asarray(v, dtype=np.float64)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
 
 
 def se3_log(pose: np.ndarray) -> np.ndarray:
@@ -119,3 +123,29 @@ def body_twist(relative: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]
         raise ValueError(f"dt must be positive, got {dt}")
     xi = se3_log(relative) / dt
     return xi[:3], xi[3:]
+
+
+def smallest_eigenvectors(matrices: np.ndarray) -> np.ndarray:
+    """Unit eigenvectors of the smallest eigenvalue of symmetric 3x3 matrices (m, 3, 3) -> (m, 3), in
+    closed form (a point cloud's normals; ~4x faster than ``np.linalg.eigh``); where that eigenvalue is
+    (nearly) repeated and the closed form has no direction, ``eigh``'s."""
+    a = np.asarray(matrices, dtype=np.float64)
+    d0, d1, d2, a01, a02, a12 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2], a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
+    mean = (d0 + d1 + d2) / 3
+    b0, b1, b2 = d0 - mean, d1 - mean, d2 - mean
+    spread = np.sqrt((b0 * b0 + b1 * b1 + b2 * b2 + 2 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6)
+    scale = np.where(spread > 0, spread, 1.0)
+    det = (b0 * (b1 * b2 - a12 * a12) - a01 * (a01 * b2 - a12 * a02) + a02 * (a01 * a12 - b1 * a02)) / scale ** 3
+    smallest = mean + 2 * spread * np.cos(np.arccos(np.clip(det / 2, -1.0, 1.0)) / 3 + 2 * np.pi / 3)
+    shifted = a - smallest[:, None, None] * np.eye(3)
+    # the eigenvector is orthogonal to every row of A - lambda I: the longest cross product of two rows
+    crosses = np.stack([np.cross(shifted[:, 0], shifted[:, 1]), np.cross(shifted[:, 0], shifted[:, 2]),
+                        np.cross(shifted[:, 1], shifted[:, 2])], axis=1)
+    lengths = np.einsum("mki,mki->mk", crosses, crosses)
+    rows = np.arange(len(a))
+    best = lengths.argmax(axis=1)
+    vectors = crosses[rows, best] / np.sqrt(np.maximum(lengths[rows, best], 1e-300))[:, None]
+    unclear = ~(lengths[rows, best] > 1e-18 * scale ** 4)
+    if unclear.any():
+        vectors[unclear] = np.linalg.eigh(a[unclear])[1][:, :, 0]
+    return vectors

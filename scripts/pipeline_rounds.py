@@ -21,14 +21,14 @@ import numpy as np
 
 
 def run_rounds(scans: list[np.ndarray], model: str | None, rounds: int, register_threads: int | None,
-               model_threads: int) -> dict:
+               model_threads: int, initial_guess: str = "auto") -> dict:
     """Per-scan wall times (ms) of the default pipeline and of KISS-ICP, and the pipeline's stages."""
     from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
     from pointdifformer_ros.model.runtime import load_registrar
     from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 
     registrar = load_registrar(model, load=False)
-    options = {"model_threads": model_threads}
+    options = {"model_threads": model_threads, "initial_guess": initial_guess}
     if register_threads is not None:  # left out: the checkout's default
         options["model_register_threads"] = register_threads
     pipeline_ms, kiss_ms, stages = [], [], []
@@ -61,16 +61,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--register-threads", type=int, default=None,
                         help="model_register_threads (default: the checkout's default)")
     parser.add_argument("--model-threads", type=int, default=1)
+    parser.add_argument("--initial-guess", choices=("auto", "model", "velocity"), default="auto",
+                        help="velocity: the refinement alone (no model pass)")
     parser.add_argument("--out", type=Path, default=None, help="write every scan's times here (JSON)")
     args = parser.parse_args(argv)
     files = sorted(args.scans.glob("*.bin"))
     if len(files) < 3 or args.rounds < 1:
         parser.error(f"need >= 3 .bin scans in {args.scans} (found {len(files)}) and --rounds >= 1")
-    scans = [np.fromfile(f, dtype=np.float32).reshape(-1, 4)[:, :3].copy() for f in files]
+    from pointdifformer_ros.datasets.kitti import read_bin
     from pointdifformer_ros.errors import UserError
 
     try:
-        result = run_rounds(scans, args.model, args.rounds, args.register_threads, args.model_threads)
+        scans = [read_bin(f, 4)[:, :3].copy() for f in files]
+        result = run_rounds(scans, args.model, args.rounds, args.register_threads, args.model_threads,
+                            args.initial_guess)
     except UserError as exc:  # a bad model file or setting: one line, not a traceback
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -256,21 +256,3 @@ def test_scans_reach_the_model_process_whole_through_shared_memory_or_the_socket
     finally:
         receiver.close()
         sender.close()
-
-
-def test_a_started_step_says_when_its_answer_is_in(frames, registrar):
-    """The pipeline asks ready() to choose the covariance threads: it must turn true once the model process
-    has answered (and the answer must then come at once), and a local step is always ready."""
-    child = ModelProcess(str(registrar.path), "cpu", "float32", threads=1)
-    try:
-        pending = child.start(frames[0].points, registrar.preprocess, [0], None)
-        assert not pending.ready()  # sampling and encoding take tens of milliseconds; the poll takes microseconds
-        deadline = time.monotonic() + 120
-        while not pending.ready() and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert pending.ready()
-        t0 = time.perf_counter()
-        assert pending().relative is None and time.perf_counter() - t0 < 0.5
-    finally:
-        child.close()
-    assert LocalModel(registrar).start(frames[0].points, registrar.preprocess, [0], None).ready()

@@ -10,7 +10,7 @@ from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
 from pointdifformer_ros.evaluation.robustness import Knocks, kept_frames
 from pointdifformer_ros.geometry import invert, make_pose, transform_points
 from pointdifformer_ros.model.runtime import load_registrar
-from pointdifformer_ros.model.worker import ModelOutcome, PendingStep
+from pointdifformer_ros.model.worker import ModelOutcome
 from pointdifformer_ros.odometry.choice import best_alignment, mirror_twin
 from pointdifformer_ros.odometry import pipeline as pipeline_module
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
@@ -224,7 +224,7 @@ class _FarModel:
     """The model's stand-in: every registration 10 m off, as the model is beyond the motions it knows."""
 
     def start(self, points, preprocess, seeds, previous, passes):
-        return PendingStep(lambda: ModelOutcome("encoded", make_pose(np.eye(3), [10.0, 0.0, 0.0]), 0.5))
+        return lambda: ModelOutcome("encoded", make_pose(np.eye(3), [10.0, 0.0, 0.0]), 0.5)
 
     def close(self):
         pass
@@ -433,14 +433,15 @@ def test_recovery_shifts_mend_a_coarse_result_stuck_in_a_wrong_minimum(urban, sh
     assert pipeline.stats.recoveries == 1 and pipeline.stats.recovery_ms > 0
 
 
-def test_the_gicp_cloud_built_later_and_on_two_threads_is_the_same(urban):
-    """The pipeline builds a scan's GICP cloud after KISS-ICP's step, on the model's core too when it is
-    free: the covariances (each point's alone) and what the refinement computes from them must not change."""
+def test_the_covariances_built_later_and_on_two_threads_are_the_same(urban):
+    """The coarse step builds every point's covariance when it first needs one, on covariance_threads: the
+    covariances (each point's alone) and what the coarse step computes from them must not change."""
     refiner = OdometryPipeline(None, PipelineConfig(initial_guess="velocity")).refiner
-    now = refiner.prepare(urban[3].points, urban[3].time, np.zeros(6))
-    later = refiner.prepare(urban[3].points, urban[3].time, np.zeros(6), complete=False)
+    now = refiner.complete(refiner.prepare(urban[3].points, urban[3].time, np.zeros(6)), threads=1)
+    later = refiner.prepare(urban[3].points, urban[3].time, np.zeros(6), index=False)
     assert later.cloud is None and later.tree is None
-    assert refiner.complete(later, threads=2) is later and later.cloud is not None
+    assert refiner.index(later) is later and later.tree is not None and not later.covariances
+    assert refiner.complete(later, threads=2) is later and later.covariances
     assert np.array_equal(np.asarray(now.cloud.covs()), np.asarray(later.cloud.covs()))
     cloud = later.cloud
     refiner.complete(later, threads=1)
@@ -451,14 +452,66 @@ def test_the_gicp_cloud_built_later_and_on_two_threads_is_the_same(urban):
     assert np.array_equal(a.relative, b.relative) and np.array_equal(a.hessian, b.hessian) and a.fit == b.fit
 
 
-def test_a_scan_whose_cloud_was_not_built_is_completed_where_it_is_needed(urban):
+def test_only_the_coarse_step_builds_every_covariance(urban):
+    """KISS-ICP's step, its linearisation and the fit need the k-d trees only (the covariances cost ~25 ms a
+    scan); a coarse step completes both clouds, the previous one too."""
     refiner = OdometryPipeline(None, PipelineConfig(initial_guess="velocity")).refiner
-    first = refiner.prepare(urban[0].points, urban[0].time, np.zeros(6), complete=False)
+    first = refiner.prepare(urban[0].points, urban[0].time, np.zeros(6), index=False)
     refiner.accept(first, np.eye(4), None, np.eye(4))
-    assert refiner.previous.cloud is not None  # the next scan's target
-    second = refiner.prepare(urban[1].points, urban[1].time, np.zeros(6), complete=False)
-    found = refiner.linearise(second, Alignment(invert(urban[0].pose) @ urban[1].pose, 0.5, "velocity"))
-    assert second.cloud is not None and found.hessian is not None and found.inliers > 100
+    assert refiner.previous.tree is not None and not refiner.previous.covariances  # the next scan's target
+    second = refiner.prepare(urban[1].points, urban[1].time, np.zeros(6), index=False)
+    truth = invert(urban[0].pose) @ urban[1].pose
+    found = refiner.linearise(second, Alignment(truth, refiner.fit(refiner.index(second), truth), "velocity"))
+    assert found.hessian is not None and found.inliers > 100 and found.fit > 0.3
+    assert not second.covariances and not first.covariances
+    refiner.coarse(second, truth, "velocity")
+    assert second.covariances and first.covariances
+
+
+def test_the_linearisation_sums_small_gicps_own_terms(urban):
+    """Over every cloud point, the numpy GICP normal equations are small_gicp's (its covariances, its
+    Hessian at the pose); over the probe (a fifth), scaled to the cloud, they give nearly the same covariance."""
+    import small_gicp
+
+    from pointdifformer_ros.geometry import nearest_rotation
+    from pointdifformer_ros.odometry.refinement import gicp_normal_equations, plane_covariances
+
+    refiner = OdometryPipeline(None, PipelineConfig(initial_guess="velocity")).refiner
+    c = refiner.config
+    previous, scan = (refiner.complete(refiner.prepare(urban[i].points, urban[i].time, np.zeros(6))) for i in (5, 6))
+    covs = plane_covariances(scan.cloud_points, scan.tree, scan.cloud_points, c.num_neighbors)
+    np.testing.assert_allclose(covs, np.asarray(scan.cloud.covs())[:, :3, :3], atol=1e-6)
+    pose = nearest_rotation(invert(urban[5].pose) @ urban[6].pose @ make_pose(np.eye(3), [0.05, -0.03, 0.0]))
+    hessian, _, inliers = gicp_normal_equations(scan.cloud_points, covs, previous.cloud_points, previous.tree, pose,
+                                                c.coarse_gates[-1], c.num_neighbors)
+    theirs = small_gicp.align(previous.cloud, scan.cloud, previous.tree, init_T_target_source=pose,
+                              registration_type="GICP", max_correspondence_distance=c.coarse_gates[-1],
+                              max_iterations=1)
+    assert inliers == theirs.num_inliers
+    np.testing.assert_allclose(hessian, np.asarray(theirs.H), rtol=1e-6, atol=1e-6 * np.abs(theirs.H).max())
+    refiner.previous = previous
+    step = Alignment(pose, 0.5, "velocity")
+    full = Alignment(pose, 0.5, "velocity", np.asarray(theirs.H), float(theirs.error), int(theirs.num_inliers))
+    (ours, ours_condition), (exact, exact_condition) = refiner.covariance(refiner.linearise(scan, step), []), \
+        refiner.covariance(full, [])
+    np.testing.assert_allclose(np.sqrt(np.diag(ours)), np.sqrt(np.diag(exact)), rtol=0.15)
+    assert 0.8 < ours_condition / exact_condition < 1.25
+
+
+def test_smallest_eigenvectors_in_closed_form_match_eigh():
+    from pointdifformer_ros.geometry import smallest_eigenvectors
+
+    rng = np.random.default_rng(3)
+    axes = Rotation.random(500, random_state=4).as_matrix()
+    spectra = np.concatenate([rng.uniform(0.0, 1.0, (497, 3)), [[1.0, 1.0, 1.0], [0.0, 1.0, 1.0], [0.0, 0.0, 2.0]]])
+    matrices = axes @ (spectra[:, :, None] * np.eye(3)) @ axes.transpose(0, 2, 1)
+    ours = smallest_eigenvectors(matrices)
+    theirs = np.linalg.eigh(matrices)[1][:, :, 0]
+    assert np.allclose(np.linalg.norm(ours, axis=1), 1.0)
+    values = np.einsum("mi,mij,mj->m", ours, matrices, ours)  # the Rayleigh quotient: the smallest eigenvalue
+    np.testing.assert_allclose(values, np.linalg.eigvalsh(matrices)[:, 0], atol=1e-9)
+    clear = np.sort(spectra, axis=1)[:, 1] - np.sort(spectra, axis=1)[:, 0] > 1e-3
+    assert np.all(np.abs(np.einsum("mi,mi->m", ours, theirs))[clear] > 1 - 1e-9)
 
 
 @pytest.mark.parametrize("sweep_start", [-0.1, -0.05, 0.0])  # the driver stamps the sweep's end, middle, start

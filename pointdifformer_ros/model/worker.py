@@ -41,15 +41,8 @@ class ModelOutcome:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
-class PendingStep:
-    """A started model step: call it for its outcome (or its ScanError); ``ready()`` says whether that
-    would return without waiting."""
-
-    def __init__(self, result: Callable[[], ModelOutcome], ready: Callable[[], bool] = lambda: True):
-        self._result, self.ready = result, ready
-
-    def __call__(self) -> ModelOutcome:
-        return self._result()
+# A started model step: call it for its outcome (or its ScanError).
+PendingStep = Callable[[], ModelOutcome]
 
 
 @contextlib.contextmanager
@@ -137,8 +130,8 @@ class LocalModel:
             outcome = ModelOutcome(*model_step(self.registrar, points, preprocess, seeds, previous, passes))
         except ScanError as exc:
             error = exc
-            return PendingStep(lambda: _raise(error))
-        return PendingStep(lambda: outcome)
+            return lambda: _raise(error)
+        return lambda: outcome
 
     def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
                    previous: Any, passes: int = 1) -> Iterator[tuple[float, np.ndarray]]:
@@ -256,13 +249,7 @@ class ModelProcess:
             relative, quality, timings = self._receive()
             return ModelOutcome(handle, relative, quality, timings)
 
-        return PendingStep(result, self._ready)
-
-    def _ready(self) -> bool:
-        try:
-            return not self._pending or self._conn.poll()
-        except OSError:  # the process stopped: the result call reports it
-            return True
+        return result
 
     def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
                    previous: Any, passes: int = 1) -> Iterator[tuple[float, np.ndarray]]:

@@ -182,7 +182,7 @@ class OdometryPipeline:
         pending = self._start_model(points, first) if self._model is not None else None  # runs beside what follows
         t0 = time.perf_counter()
         timings["model_start"] = (t0 - t_start) * 1e3
-        scan = refiner.prepare(points, times, np.zeros(6) if first else refiner.deskew_velocity, complete=False)
+        scan = refiner.prepare(points, times, np.zeros(6) if first else refiner.deskew_velocity, index=False)
         timings["prepare"] = (time.perf_counter() - t0) * 1e3
         prediction = np.eye(4) if first else refiner.predict(float(dt))  # type: ignore[arg-type]
         alignments: list[Alignment] = []
@@ -194,13 +194,11 @@ class OdometryPipeline:
             step = refiner.fine(scan, Alignment(prediction, 0.0, "velocity"))
         t1 = time.perf_counter()
         timings["velocity"] = (t1 - t0) * 1e3 - timings["prepare"]
-        # the GICP cloud: on the model's core too once the model is done (the same covariances either way)
-        free = pending is None or pending.ready()
-        refiner.complete(scan, c.covariance_threads if free else None)
+        refiner.index(scan)
         if step is not None:  # the GICP normal equations at KISS-ICP's step, for the covariance
             step = refiner.linearise(scan, step)
             alignments.append(step)
-        timings["gicp"] = (time.perf_counter() - t1) * 1e3  # the cloud, covariances, tree and linearisation
+        timings["gicp"] = (time.perf_counter() - t1) * 1e3  # the cloud's tree and the linearisation
         encoded, model_rel = None, None
         if pending is not None:
             try:

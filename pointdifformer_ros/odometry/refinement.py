@@ -5,14 +5,15 @@ deskew, voxel grids) and small_gicp (a wide-basin scan-to-scan GICP step, its He
 Per scan:
 
 1. ``prepare``: deskew with the current velocity over the scan's time span (to the header stamp's
-   time), KISS-ICP's two voxel grids; ``complete``: a small_gicp cloud with covariances and a k-d
-   tree (the next scan's target), which KISS-ICP's step does not need, so the pipeline builds it
-   when the model's core is free;
+   time), KISS-ICP's two voxel grids; ``index``: a small_gicp cloud and k-d tree (the fit score's
+   target for the next scan);
 2. ``fine``: KISS-ICP's scan-to-map alignment from an initial guess, behind its adaptive 3-sigma
-   gate, then the fit check; ``linearise``: the GICP normal equations at its result;
+   gate, then the fit check; ``linearise``: the GICP normal equations at its result, summed over the
+   fit score's probe points (a fifth of the cloud, scaled to its size: the covariance's source);
 3. ``coarse`` (when the guesses disagree or fit poorly): from one initial guess, scan-to-scan GICP
    against the last accepted scan with a wide gate (``coarse_gates``): the first step must admit
-   the model's error; ``fine`` follows from the best;
+   the model's error; ``fine`` follows from the best. Only this step needs every point's covariance
+   (``complete``, built when first needed);
 4. ``accept``: the scan goes into the map at its pose (a wrong pose would corrupt the map for
    every later scan, so only a checked one does).
 
@@ -29,7 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.geometry import adjoint, invert, nearest_rotation, se3_exp, se3_log, transform_points
+from pointdifformer_ros.geometry import (adjoint, invert, nearest_rotation, se3_exp, se3_log, skew, smallest_eigenvectors,
+                                         transform_points)
 from pointdifformer_ros.optional import require
 
 
@@ -65,8 +67,9 @@ class RefinementConfig:
     variance_floor_m: float = 0.02
     variance_floor_rad: float = 0.002
     num_threads: int = 1
-    # threads of small_gicp's covariance estimation when a core is free (the model's has finished): each
-    # point's covariance is computed alone, so the result is the same on any count (tested)
+    # threads of small_gicp's covariance estimation for the coarse step, which runs once the model has
+    # finished (its core is free): each point's covariance is computed alone, so the result is the same
+    # on any count (tested)
     covariance_threads: int = 2
 
     def same_basin(self, a: np.ndarray, b: np.ndarray) -> bool:
@@ -102,8 +105,10 @@ class PreparedScan:
     cloud_points: np.ndarray  # the GICP cloud's points
     probe: np.ndarray  # subset of cloud points for the fit score
     deskewed: bool = False  # motion-corrected with a nonzero velocity
-    cloud: object = None  # small_gicp.PointCloud with covariances (MapRefiner.complete)
+    cloud: object = None  # small_gicp.PointCloud over cloud_points (MapRefiner.index)
     tree: object = None  # small_gicp.KdTree over cloud
+    covariances: bool = False  # cloud carries every point's covariance (MapRefiner.complete)
+    probe_covariances: np.ndarray | None = None  # (len(probe), 3, 3), for the linearisation
 
 
 @dataclass
@@ -137,6 +142,49 @@ def sweep_times(times: np.ndarray | None, keep: np.ndarray) -> np.ndarray:
         return np.zeros(0)
     stamps[~known] = np.median(stamps[known])
     return stamps if 0 < np.ptp(stamps) < 1.0 else np.zeros(0)
+
+
+# small_gicp's covariance of a point: its neighbourhood's principal axes, with the variance of a plane
+# (1e-3) along the normal and 1 along the other two
+PLANE_NORMAL_VARIANCE = 1e-3
+
+
+def plane_covariances(points: np.ndarray, tree: object, queries: np.ndarray, k: int) -> np.ndarray:
+    """small_gicp's point covariances (``estimate_covariances``) at ``queries`` (m, 3) -> (m, 3, 3), from
+    each query's ``k`` nearest ``points`` (``tree`` over them; a query that is one of the points is among
+    its own neighbours, as there)."""
+    index, _ = tree.batch_knn_search(queries, k, num_threads=1)
+    neighbours = points[np.asarray(index, dtype=np.int64)]
+    centred = neighbours - neighbours.mean(axis=1, keepdims=True)
+    normal = smallest_eigenvectors(np.matmul(centred.transpose(0, 2, 1), centred))
+    return np.eye(3) - (1.0 - PLANE_NORMAL_VARIANCE) * normal[:, :, None] * normal[:, None, :]
+
+
+def gicp_normal_equations(source: np.ndarray, source_covariances: np.ndarray, target: np.ndarray,
+                          target_tree: object, pose: np.ndarray, gate: float,
+                          k: int) -> tuple[np.ndarray, float, int]:
+    """small_gicp's GICP linearisation at ``pose`` (target <- source): the Hessian H (right perturbation,
+    order rx, ry, rz, x, y, z), the error sum(r^T W r) / 2 and the inlier count, over the source points whose
+    nearest target point lies within ``gate``; W = (C_target + R C_source R^T)^-1, the target's covariances
+    from its ``k`` nearest neighbours."""
+    rotation, translation = pose[:3, :3], pose[:3, 3]
+    moved = source @ rotation.T + translation
+    index, sq = target_tree.batch_nearest_neighbor_search(moved, num_threads=1)
+    inlier = np.asarray(sq) < gate * gate
+    points, partners = source[inlier], target[np.asarray(index, dtype=np.int64)[inlier]]
+    m = len(points)
+    if m == 0:
+        return np.zeros((6, 6)), 0.0, 0
+    combined = plane_covariances(target, target_tree, partners, k) + rotation @ source_covariances[inlier] @ rotation.T
+    weight = np.linalg.inv(combined)
+    residual = partners - moved[inlier]
+    jacobian = np.empty((m, 3, 6))
+    jacobian[:, :, :3] = rotation @ skew(points)  # d(R p + t) / d(rotation), right perturbation
+    jacobian[:, :, 3:] = -rotation
+    weighted = np.matmul(jacobian.transpose(0, 2, 1), weight)  # (m, 6, 3)
+    hessian = weighted.transpose(1, 0, 2).reshape(6, 3 * m) @ jacobian.reshape(3 * m, 6)
+    error = 0.5 * float(np.einsum("ma,mab,mb->", residual, weight, residual))
+    return 0.5 * (hessian + hessian.T), error, m
 
 
 def agree(a: np.ndarray, b: np.ndarray, metres: float, degrees: float) -> bool:
@@ -188,9 +236,9 @@ class MapRefiner:
     # ---------------------------------------------------------------- per scan
 
     def prepare(self, points: np.ndarray, times: np.ndarray | None, velocity: np.ndarray,
-                complete: bool = True) -> PreparedScan:
+                index: bool = True) -> PreparedScan:
         """Deskew (with ``velocity``, a body twist per second) and voxelise one raw scan (N, 3), and
-        unless ``complete`` is False build its GICP cloud (:meth:`complete`). Changes no state."""
+        unless ``index`` is False build its GICP cloud and k-d tree (:meth:`index`). Changes no state."""
         c = self.config
         points = np.asarray(points, dtype=np.float64)[:, :3]
         finite = np.isfinite(points).all(axis=1)
@@ -214,18 +262,24 @@ class MapRefiner:
                             f"in [{c.min_range}, {c.max_range}] m; too few to refine")
         probe = cloud_points[:: max(1, len(cloud_points) // 2000)]
         scan = PreparedScan(frame, map_points, source, cloud_points, probe, bool(stamps.size and np.any(velocity)))
-        return self.complete(scan) if complete else scan
+        return self.index(scan) if index else scan
+
+    def index(self, scan: PreparedScan) -> PreparedScan:
+        """Build ``scan``'s small_gicp cloud and k-d tree (once). Returns ``scan``."""
+        if scan.cloud is None:
+            scan.cloud = self._sg.PointCloud(scan.cloud_points)
+            scan.tree = self._sg.KdTree(scan.cloud, num_threads=self.config.num_threads)
+        return scan
 
     def complete(self, scan: PreparedScan, threads: int | None = None) -> PreparedScan:
-        """Build ``scan``'s small_gicp cloud, k-d tree and covariances (once; covariances on ``threads``,
-        default ``num_threads``: the same result on any count). Returns ``scan``."""
-        if scan.cloud is None:
+        """Index ``scan`` and give its cloud every point's covariance, for the coarse step (once; on
+        ``threads``, default ``covariance_threads``: the same result on any count). Returns ``scan``."""
+        self.index(scan)
+        if not scan.covariances:
             c = self.config
-            cloud = self._sg.PointCloud(scan.cloud_points)
-            tree = self._sg.KdTree(cloud, num_threads=c.num_threads)
-            self._sg.estimate_covariances(cloud, tree, num_neighbors=c.num_neighbors,
-                                          num_threads=threads or c.num_threads)
-            scan.cloud, scan.tree = cloud, tree
+            self._sg.estimate_covariances(scan.cloud, scan.tree, num_neighbors=c.num_neighbors,
+                                          num_threads=threads or c.covariance_threads)
+            scan.covariances = True
         return scan
 
     def predict(self, dt: float) -> np.ndarray:
@@ -238,6 +292,7 @@ class MapRefiner:
         ``gates`` (default ``coarse_gates``)."""
         c = self.config
         assert self.previous is not None
+        self.complete(self.previous)
         self.complete(scan)
         start = nearest_rotation(guess)
         for gate in gates or c.coarse_gates:  # coarse to fine: the first gate admits the guess's error
@@ -263,16 +318,21 @@ class MapRefiner:
         return alignments
 
     def linearise(self, scan: PreparedScan, alignment: Alignment) -> Alignment:
-        """``alignment`` with the GICP normal equations at its pose (one linearisation; the pose stays)."""
+        """``alignment`` with the GICP normal equations at its pose (the pose stays) against the last
+        accepted scan, behind the last coarse gate: summed over the probe points and scaled to the
+        cloud's size (the probe is every n-th cloud point; the full sum cost ~35 ms a scan, this ~5)."""
         c = self.config
-        assert self.previous is not None
-        self.complete(scan)
-        result = self._sg.align(self.previous.cloud, scan.cloud, self.previous.tree,
-                                init_T_target_source=nearest_rotation(alignment.relative), registration_type="GICP",
-                                max_correspondence_distance=c.coarse_gates[-1], max_iterations=1,
-                                num_threads=c.num_threads)
-        return dataclasses.replace(alignment, hessian=np.asarray(result.H, dtype=np.float64), error=float(result.error),
-                                   inliers=int(result.num_inliers))
+        previous = self.previous
+        assert previous is not None
+        self.index(scan)
+        if scan.probe_covariances is None:
+            scan.probe_covariances = plane_covariances(scan.cloud_points, scan.tree, scan.probe, c.num_neighbors)
+        hessian, error, inliers = gicp_normal_equations(scan.probe, scan.probe_covariances, previous.cloud_points,
+                                                        previous.tree, nearest_rotation(alignment.relative),
+                                                        c.coarse_gates[-1], c.num_neighbors)
+        ratio = len(scan.cloud_points) / len(scan.probe)
+        return dataclasses.replace(alignment, hessian=hessian * ratio, error=error * ratio,
+                                   inliers=int(round(inliers * ratio)))
 
     def fit(self, scan: PreparedScan, relative: np.ndarray) -> float:
         """Fit score of ``relative`` (see the module docstring)."""
@@ -338,7 +398,7 @@ class MapRefiner:
                 self.deskew_velocity = self.velocity if smooth else np.zeros(6)
         self.pose = nearest_rotation(new_pose)
         self.map.update(scan.map_points, self.pose)
-        self.previous = self.complete(scan)
+        self.previous = self.index(scan)
 
     def restart_map(self, scan: PreparedScan, relative: np.ndarray) -> None:
         """No candidate fit: keep the pose continuous (REP-105) but rebuild the map from this scan."""
@@ -348,4 +408,4 @@ class MapRefiner:
         self.velocity = np.zeros(6)
         self.deskew_velocity = np.zeros(6)
         self.map.update(scan.map_points, self.pose)
-        self.previous = self.complete(scan)
+        self.previous = self.index(scan)
