@@ -320,7 +320,8 @@ class MapRefiner:
     def linearise(self, scan: PreparedScan, alignment: Alignment) -> Alignment:
         """``alignment`` with the GICP normal equations at its pose (the pose stays) against the last
         accepted scan, behind the last coarse gate: summed over the probe points and scaled to the
-        cloud's size (the probe is every n-th cloud point; the full sum cost ~35 ms a scan, this ~5)."""
+        cloud's size (the probe is every n-th cloud point; every point's covariance and small_gicp's
+        linearisation cost ~27-31 ms a scan, this ~18)."""
         c = self.config
         previous = self.previous
         assert previous is not None
