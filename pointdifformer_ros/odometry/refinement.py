@@ -167,8 +167,8 @@ def gicp_normal_equations(source: np.ndarray, source_covariances: np.ndarray, ta
     order rx, ry, rz, x, y, z), the error sum(r^T W r) / 2 and the inlier count, over the source points whose
     nearest target point lies within ``gate``; W = (C_target + R C_source R^T)^-1, the target's covariances
     from its ``k`` nearest neighbours."""
-    rotation, translation = pose[:3, :3], pose[:3, 3]
-    moved = source @ rotation.T + translation
+    rotation = pose[:3, :3]
+    moved = transform_points(pose, source)
     index, sq = target_tree.batch_nearest_neighbor_search(moved, num_threads=1)
     inlier = np.asarray(sq) < gate * gate
     points, partners = source[inlier], target[np.asarray(index, dtype=np.int64)[inlier]]
@@ -338,7 +338,7 @@ class MapRefiner:
     def fit(self, scan: PreparedScan, relative: np.ndarray) -> float:
         """Fit score of ``relative`` (see the module docstring)."""
         assert self.previous is not None
-        moved = scan.probe @ relative[:3, :3].T + relative[:3, 3]
+        moved = transform_points(relative, scan.probe)
         _, sq = self.previous.tree.batch_nearest_neighbor_search(moved, num_threads=self.config.num_threads)
         sq = np.asarray(sq, dtype=np.float64)
         return float(np.mean(sq < self.config.fit_distance ** 2))
