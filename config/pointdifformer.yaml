@@ -20,6 +20,7 @@ pointdifformer:
     model_process: true         # the model in its own process, on another core beside the refinement
     model_threads: 1            # torch threads of that process for sampling and encoding (beside the refinement)
     model_register_threads: 0   # ... for the registration and for recovery; 0: auto (2 with float32 attention on a CPU at >= 512 points, else 1: README, Speed)
+    refinement_threads: 1       # KISS-ICP's registration and small_gicp: 1 leaves the other core to the model, same poses every run; more where cores are free (initial_guess velocity, a GPU; README, Which setting to pick), poses then move in the last bits
     model_passes: 1             # model passes per pair, each on the scan moved by the estimate so far; cost x passes
     velocity_step_gap: 0.45     # s; over a longer gap the velocity guess goes coarse to fine like the others, not straight into KISS-ICP's step (slow and often wrong from a poor prediction); 0: never
     recovery_fit: 0.4           # the best initial guess fits below this (and the velocity and model guesses disagree): try the yaw hypotheses (README, Recovery); 0 disables

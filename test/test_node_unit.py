@@ -192,6 +192,7 @@ def test_params_file_loads_through_rcl_to_the_defaults(ros):
     ({"recovery_max_gap": -0.5}, "recovery_max_gap must be in [0.0, 60.0]"),
     ({"recovery_time_limit": 61.0}, "recovery_time_limit must be in [0.0, 60.0]"),
     ({"velocity_step_gap": -0.1}, "velocity_step_gap must be in [0.0, 60.0]"),
+    ({"refinement_threads": 0}, "refinement_threads must be in [1, 256]"),
     ({"recovery_yaws_deg": [30.0, 200.0]}, "parameter recovery_yaws_deg must be finite degrees in [-180, 180]"),
     ({"recovery_yaws_deg": ["a"]}, "recovery_yaws_deg must be a list of numbers"),
 ])
@@ -210,6 +211,11 @@ def test_bad_settings_give_one_line_naming_the_parameter(values, message):
 def test_bad_command_line_parameters_raise_user_error(ros, args, message):
     with pytest.raises(UserError, match=message.replace("[", r"\[")):
         _node(ros, args=args)
+
+
+def test_refinement_threads_reach_the_refinement():
+    settings = NodeSettings.from_values({"refinement_threads": 2, "initial_guess": "velocity"})
+    assert settings.pipeline.refine.num_threads == 2 and NodeSettings.from_values({}).pipeline.refine.num_threads == 1
 
 
 def test_quaternion_close_to_unit_is_normalised():

@@ -1,11 +1,15 @@
 """The map refinement in the one pipeline: bridged gaps, knocks, degenerate geometry, covariance, safety."""
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pointdifformer_ros.errors import ScanError
+from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
 from pointdifformer_ros.evaluation.robustness import Knocks, kept_frames
 from pointdifformer_ros.geometry import invert, make_pose, transform_points
@@ -14,7 +18,7 @@ from pointdifformer_ros.model.worker import ModelOutcome
 from pointdifformer_ros.odometry.choice import best_alignment, mirror_twin
 from pointdifformer_ros.odometry import pipeline as pipeline_module
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
-from pointdifformer_ros.odometry.refinement import Alignment, RefinementConfig
+from pointdifformer_ros.odometry.refinement import Alignment, MapRefiner, RefinementConfig
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
 
 
@@ -450,6 +454,56 @@ def test_the_covariances_built_later_and_on_two_threads_are_the_same(urban):
     truth = invert(urban[2].pose) @ urban[3].pose
     a, b = refiner.coarse(now, truth, "velocity"), refiner.coarse(later, truth, "velocity")
     assert np.array_equal(a.relative, b.relative) and np.array_equal(a.hessian, b.hessian) and a.fit == b.fit
+
+
+@pytest.mark.parametrize("bad", [0, True, 2.0, 257])
+def test_refinement_threads_must_be_a_count(bad):
+    with pytest.raises(UserError, match=r"refinement.num_threads must be an integer in \[1, 256\]"):
+        RefinementConfig(num_threads=bad)
+
+
+def test_the_linearisation_and_fit_on_two_threads_are_the_same(urban):
+    """small_gicp's searches find the same neighbours on any thread count, so the covariance's terms and
+    the fit score do not move with refinement threads."""
+    truth = invert(urban[2].pose) @ urban[3].pose
+    results = []
+    for threads in (1, 2):
+        refiner = MapRefiner(RefinementConfig(num_threads=threads))
+        refiner.previous = refiner.prepare(urban[2].points, urban[2].time, np.zeros(6))
+        scan = refiner.prepare(urban[3].points, urban[3].time, np.zeros(6))
+        results.append(refiner.linearise(scan, Alignment(truth, refiner.fit(scan, truth), "velocity")))
+    one, two = results
+    assert np.array_equal(one.hessian, two.hessian) and one.error == two.error and one.inliers == two.inliers
+    assert one.fit == two.fit > 0.5
+
+
+_THREADED_RUN = """
+import json, sys
+import numpy as np
+from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
+from pointdifformer_ros.odometry.refinement import RefinementConfig
+scans = np.load(sys.argv[1])
+pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", refine=RefinementConfig(num_threads=2)))
+n = len(scans["stamps"])
+out = [pipeline.process(float(scans["stamps"][i]), scans[f"p{i}"], scans[f"t{i}"]).relative.tolist() for i in range(n)]
+print(json.dumps(out))
+"""
+
+
+def test_two_refinement_threads_move_the_poses_in_the_last_bits_only(urban, tmp_path):
+    """KISS-ICP's thread limit is per process (its first registration sets it), so the two-thread run is a
+    fresh process: KISS-ICP's and small_gicp's parallel reductions may change the last bits, nothing more."""
+    frames = urban[:8]
+    np.savez(tmp_path / "scans.npz", stamps=np.array([f.stamp for f in frames]),
+             **{f"p{i}": f.points for i, f in enumerate(frames)}, **{f"t{i}": f.time for i, f in enumerate(frames)})
+    run = subprocess.run([sys.executable, "-c", _THREADED_RUN, str(tmp_path / "scans.npz")], capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    two = np.array(json.loads(run.stdout.strip().splitlines()[-1]))
+    one, _ = _run(OdometryPipeline(None, PipelineConfig(initial_guess="velocity")), frames)
+    for a, b in zip(one, two):
+        t, r = _errors(a.relative, b)
+        assert t < 1e-6 and r < 1e-5
 
 
 def test_only_the_coarse_step_builds_every_covariance(urban):

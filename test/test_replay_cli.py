@@ -47,7 +47,7 @@ def test_schema_outputs_and_accuracy_on_kitti_layout(kitti_root, tmp_path, capsy
     printed = capsys.readouterr().out
     assert "icp" in printed and "kiss-icp" in printed and "x time" in printed
     doc = read_metrics(out)
-    assert set(doc) == {"methods", "input", "model"} and doc["model"] is None
+    assert set(doc) == {"methods", "input", "model", "pipeline"} and doc["model"] is None and doc["pipeline"] is None
     assert list(doc["methods"]) == ["icp", "kiss-icp"]
     assert doc["input"]["kind"] == "kitti" and doc["input"]["frames"] == 8
     for name, m in doc["methods"].items():
@@ -248,6 +248,8 @@ def test_error_existing_output_and_bad_options(kitti_root, tmp_path, capsys):
     ("--recovery-time-limit", "-1", "must be in [0, 60.0]"),
     ("--velocity-step-gap", "nan", "must be in [0, 60.0]"),
     ("--knocks", "22.5", "expected YAW_DEG,SHIFT_M[,PROB]"),
+    ("--refinement-threads", "0", "must be in [1, 256]"),
+    ("--refinement-threads", "two", "expected an integer number of threads"),
 ])
 def test_bad_flag_values_name_the_flag(kitti_root, capsys, flag, value, message):
     with pytest.raises(SystemExit) as stop:

@@ -62,6 +62,7 @@ def test_model_row_files_and_model_info(model_path, kitti_root, tmp_path):
     assert doc["model"]["preprocess"]["num_points"] == reg.num_points
     assert doc["model"]["metadata"]["num_points"] == reg.num_points
     assert (out / "trajectory_tum.txt").is_file() and (out / "trajectory_kitti.txt").is_file()
+    assert doc["pipeline"]["initial_guess"] == "auto" and doc["pipeline"]["refinement_threads"] == 1
 
 
 def test_replay_runs_exactly_the_shared_pipeline(model_path, kitti_root, tmp_path):

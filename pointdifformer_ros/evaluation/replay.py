@@ -34,6 +34,7 @@ from pointdifformer_ros.evaluation.runner import (MODEL_METHOD, MODEL_ONLY_METHO
                                                   evaluate_run, replay_pipeline_config, run_all, run_method)
 from pointdifformer_ros.odometry.config import (INITIAL_GUESSES, LIVE_RECOVERY_TIME_LIMIT, MAX_GAP, MAX_PASSES,
                                                 MAX_RECOVERY_SHIFT_M, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig)
+from pointdifformer_ros.odometry.refinement import MAX_THREADS, RefinementConfig
 from pointdifformer_ros.optional import require
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.simulator import demo
@@ -90,6 +91,7 @@ _max_gap = _bounded(int, 0, 1000, "an integer number of frames")
 _fraction = _bounded(float, 0, 1, "a number in [0, 1]")
 _shift = _bounded(float, 0, MAX_RECOVERY_SHIFT_M, "a distance in metres")
 _gap = _bounded(float, 0, MAX_GAP, "a time in seconds")
+_threads = _bounded(int, 1, MAX_THREADS, "an integer number of threads")
 
 
 def _knocks(text: str) -> Knocks:
@@ -184,6 +186,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--recovery-shift", type=_shift, default=PipelineConfig.recovery_shift_m, metavar="M",
                      help="refinement: then, still below --recovery-fit, coarse again from the best moved this far "
                           "along +-x and +-y (default %(default)s m; 0: not)")
+    out.add_argument("--refinement-threads", type=_threads, default=RefinementConfig.num_threads, metavar="N",
+                     help="refinement: threads of KISS-ICP's registration and small_gicp (default %(default)s: "
+                          "the same poses on every run); KISS-ICP's limit is per process, so the KISS-ICP baseline "
+                          "runs on N too (GenZ-ICP on its own default, every core)")
     out.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -272,7 +278,8 @@ def run(args: argparse.Namespace) -> int:
                     recovery_yaws_deg=tuple(args.recovery_yaws), recovery_shift_m=args.recovery_shift,
                     recovery_max_gap=args.recovery_max_gap, recovery_time_limit=args.recovery_time_limit,
                     velocity_step_gap=args.velocity_step_gap)
-    config = replay_pipeline_config(None, args.seed, **settings)
+    config = replay_pipeline_config(None, args.seed, refine=RefinementConfig(num_threads=args.refinement_threads),
+                                    **settings)
     registrar, model_pre, model_info = (None, None, None)
     if MODEL_METHOD in names and config.uses_model:  # before the input: a missing model fails before a demo simulation
         registrar, model_pre, model_info = _load_model(args)
@@ -289,12 +296,14 @@ def run(args: argparse.Namespace) -> int:
             from pointdifformer_ros.evaluation.baselines import SmallGicpRegistrar, icp_pipeline_config
 
             return PipelineMethod(name, SmallGicpRegistrar(), icp_pipeline_config(base=model_pre, seed=args.seed))
-        return ScanToMapMethod(name)
+        return ScanToMapMethod(name, args.refinement_threads)
 
     crop = args.crop_box or (PAPER_CROP_BOX if args.crop_region else None)
     base = Perturbation(noise_sigma=args.noise_sigma, crop_box=crop, drop_rate=args.drop_rate, knocks=args.knocks,
                         drop_frames=args.drop_frames)
-    header = {"input": {**input_info, "perturbation": base.describe(), "seed": args.seed}, "model": model_info}
+    pipeline = {**settings, "recovery_yaws_deg": list(args.recovery_yaws), "refinement_threads": args.refinement_threads}
+    header = {"input": {**input_info, "perturbation": base.describe(), "seed": args.seed}, "model": model_info,
+              "pipeline": pipeline if MODEL_METHOD in names else None}
 
     if args.robustness:
         return _run_robustness(names, make, reader, base, header, out, args)

@@ -78,11 +78,11 @@ class ScanToMapMethod:
 
     cuda = False
 
-    def __init__(self, name: str) -> None:
-        from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
+    def __init__(self, name: str, threads: int = 1) -> None:
+        from pointdifformer_ros.evaluation.baselines import KissConfig, ScanToMapOdometry
 
         self.name = name
-        self.odometry = ScanToMapOdometry(name)
+        self.odometry = ScanToMapOdometry(name, KissConfig(num_threads=threads))
 
     def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         return self.odometry.step(points, times)

@@ -35,6 +35,9 @@ from pointdifformer_ros.geometry import (adjoint, invert, nearest_rotation, se3_
 from pointdifformer_ros.optional import require
 
 
+MAX_THREADS = 256  # of num_threads and covariance_threads
+
+
 @dataclass(frozen=True)
 class RefinementConfig:
     """Refinement settings (metres, seconds). The map side is KISS-ICP's defaults."""
@@ -66,6 +69,11 @@ class RefinementConfig:
     hessian_scale: float = 100.0
     variance_floor_m: float = 0.02
     variance_floor_rad: float = 0.002
+    # threads of KISS-ICP's registration and of small_gicp's trees, searches and coarse steps. 1 (the
+    # default) leaves the other core to the model process and gives the same poses on every run; more
+    # are faster where cores are free (initial_guess velocity, a model on a GPU, a many-core computer),
+    # but their reductions move the poses in the last bits between runs. KISS-ICP's limit is per process:
+    # the first registration made sets it for every later one (a replay's KISS-ICP baseline included)
     num_threads: int = 1
     # threads of small_gicp's covariance estimation for the coarse step, which runs once the model has
     # finished (its core is free): each point's covariance is computed alone, so the result is the same
@@ -86,9 +94,10 @@ class RefinementConfig:
         for name in ("coarse_voxel_size", "fit_distance", "same_basin_m", "same_basin_deg", "confirm_m", "confirm_deg"):
             if not getattr(self, name) > 0:
                 raise UserError(f"refinement.{name} must be > 0, got {getattr(self, name)}")
-        if isinstance(self.covariance_threads, bool) or not isinstance(self.covariance_threads, int) \
-                or self.covariance_threads < 1:
-            raise UserError(f"refinement.covariance_threads must be an integer >= 1, got {self.covariance_threads!r}")
+        for name in ("num_threads", "covariance_threads"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_THREADS:
+                raise UserError(f"refinement.{name} must be an integer in [1, {MAX_THREADS}], got {value!r}")
         if not self.coarse_gates or not all(g > 0 for g in self.coarse_gates):
             raise UserError(f"refinement.coarse_gates must be positive distances, got {self.coarse_gates}")
         if not 0 <= self.min_fit <= 1:
@@ -149,11 +158,12 @@ def sweep_times(times: np.ndarray | None, keep: np.ndarray) -> np.ndarray:
 PLANE_NORMAL_VARIANCE = 1e-3
 
 
-def plane_covariances(points: np.ndarray, tree: object, queries: np.ndarray, k: int) -> np.ndarray:
+def plane_covariances(points: np.ndarray, tree: object, queries: np.ndarray, k: int,
+                      threads: int = 1) -> np.ndarray:
     """small_gicp's point covariances (``estimate_covariances``) at ``queries`` (m, 3) -> (m, 3, 3), from
     each query's ``k`` nearest ``points`` (``tree`` over them; a query that is one of the points is among
-    its own neighbours, as there)."""
-    index, _ = tree.batch_knn_search(queries, k, num_threads=1)
+    its own neighbours, as there). The search runs on ``threads`` (the same result on any count)."""
+    index, _ = tree.batch_knn_search(queries, k, num_threads=threads)
     neighbours = points[np.asarray(index, dtype=np.int64)]
     centred = neighbours - neighbours.mean(axis=1, keepdims=True)
     normal = smallest_eigenvectors(np.matmul(centred.transpose(0, 2, 1), centred))
@@ -162,20 +172,20 @@ def plane_covariances(points: np.ndarray, tree: object, queries: np.ndarray, k: 
 
 def gicp_normal_equations(source: np.ndarray, source_covariances: np.ndarray, target: np.ndarray,
                           target_tree: object, pose: np.ndarray, gate: float,
-                          k: int) -> tuple[np.ndarray, float, int]:
+                          k: int, threads: int = 1) -> tuple[np.ndarray, float, int]:
     """small_gicp's GICP linearisation at ``pose`` (target <- source): the Hessian H (right perturbation,
     order rx, ry, rz, x, y, z), the error sum(r^T W r) / 2 and the inlier count, over the source points whose
     nearest target point lies within ``gate``; W = (C_target + R C_source R^T)^-1, the target's covariances
-    from its ``k`` nearest neighbours."""
+    from its ``k`` nearest neighbours; the searches run on ``threads``."""
     rotation = pose[:3, :3]
     moved = transform_points(pose, source)
-    index, sq = target_tree.batch_nearest_neighbor_search(moved, num_threads=1)
+    index, sq = target_tree.batch_nearest_neighbor_search(moved, num_threads=threads)
     inlier = np.asarray(sq) < gate * gate
     points, partners = source[inlier], target[np.asarray(index, dtype=np.int64)[inlier]]
     m = len(points)
     if m == 0:
         return np.zeros((6, 6)), 0.0, 0
-    combined = plane_covariances(target, target_tree, partners, k) + rotation @ source_covariances[inlier] @ rotation.T
+    combined = plane_covariances(target, target_tree, partners, k, threads) + rotation @ source_covariances[inlier] @ rotation.T
     weight = np.linalg.inv(combined)
     residual = partners - moved[inlier]
     jacobian = np.empty((m, 3, 6))
@@ -327,10 +337,11 @@ class MapRefiner:
         assert previous is not None
         self.index(scan)
         if scan.probe_covariances is None:
-            scan.probe_covariances = plane_covariances(scan.cloud_points, scan.tree, scan.probe, c.num_neighbors)
+            scan.probe_covariances = plane_covariances(scan.cloud_points, scan.tree, scan.probe, c.num_neighbors,
+                                                       c.num_threads)
         hessian, error, inliers = gicp_normal_equations(scan.probe, scan.probe_covariances, previous.cloud_points,
                                                         previous.tree, nearest_rotation(alignment.relative),
-                                                        c.coarse_gates[-1], c.num_neighbors)
+                                                        c.coarse_gates[-1], c.num_neighbors, c.num_threads)
         ratio = len(scan.cloud_points) / len(scan.probe)
         return dataclasses.replace(alignment, hessian=hessian * ratio, error=error * ratio,
                                    inliers=int(round(inliers * ratio)))

@@ -14,6 +14,7 @@ from rclpy.parameter import Parameter
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.odometry.config import (INITIAL_GUESSES, LIVE_RECOVERY_TIME_LIMIT, MAX_GAP, MAX_PASSES,
                                                 MAX_RECOVERY_SHIFT_M, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig)
+from pointdifformer_ros.odometry.refinement import MAX_THREADS, RefinementConfig
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.ros.conversions import extrinsic_from_list
 
@@ -78,6 +79,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("model_register_threads", _PIPE.model_register_threads, "torch threads of the model process for "
               "the registration and for recovery; 0: auto (2 with float32 attention on a CPU at >= 512 points, else 1)",
               int_range=(0, 256)),
+    ParamSpec("refinement_threads", _PIPE.refine.num_threads, "threads of the refinement (KISS-ICP's "
+              "registration, small_gicp): 1 leaves the other core to the model and gives the same poses on every "
+              "run; more are faster where cores are free (initial_guess velocity, a GPU, many cores), the poses "
+              "then move in the last bits between runs", int_range=(1, MAX_THREADS)),
     ParamSpec("model_passes", _PIPE.model_passes, "model passes per pair, each registering the scan moved by "
               "the estimate so far (cost x passes)", int_range=(1, MAX_PASSES)),
     ParamSpec("velocity_step_gap", _PIPE.velocity_step_gap, "over a longer gap (s) since the last accepted scan "
@@ -157,7 +162,8 @@ class _Settings:
                               velocity_step_gap=self.velocity_step_gap, recovery_fit=self.recovery_fit,
                               recovery_max_gap=self.recovery_max_gap,
                               recovery_yaws_deg=self.recovery_yaws_deg,
-                              recovery_shift_m=self.recovery_shift_m, recovery_time_limit=self.recovery_time_limit)
+                              recovery_shift_m=self.recovery_shift_m, recovery_time_limit=self.recovery_time_limit,
+                              refine=RefinementConfig(num_threads=self.refinement_threads))
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> Any:
