@@ -248,3 +248,32 @@ def test_motion_fit_exposes_a_model_that_predicts_a_typical_motion():
     assert abs(prior["tx_corr"]) < 0.3
     constant = np.stack([make_pose(np.eye(3), [0.8 * k, 0.0, 0.0]) for k in range(31)])
     assert metrics.evaluate(constant, constant)["tx_corr"] is None  # no spread in the true motion
+
+
+def _perturbed_pairs(covariance: np.ndarray, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Estimates and true motions whose errors log(T_gt T_est^-1) are drawn from N(0, covariance)."""
+    from pointdifformer_ros.geometry import se3_exp
+
+    rng = np.random.default_rng(seed)
+    est = np.stack([make_pose(Rotation.from_rotvec([0, 0, rng.uniform(-0.2, 0.2)]).as_matrix(),
+                              [rng.uniform(0.5, 1.5), rng.normal(0, 0.1), 0.0]) for _ in range(n)])
+    errors = rng.multivariate_normal(np.zeros(6), covariance, size=n)
+    return est, np.stack([se3_exp(e) @ t for e, t in zip(errors, est)])
+
+
+def test_a_calibrated_covariance_gives_nees_6_and_an_overconfident_one_more():
+    """Errors drawn from the covariance itself (a left perturbation, x y z rx ry rz, correlated) give the
+    chi-square expectations; the same errors under a covariance 4x too small in translation do not."""
+    a = np.random.default_rng(0).normal(size=(6, 6)) * 0.01
+    covariance = a @ a.T + np.diag([1e-4] * 3 + [1e-6] * 3)
+    est, gt = _perturbed_pairs(covariance, 4000, 1)
+    c = metrics.covariance_consistency(est, gt, np.repeat(covariance[None], len(est), axis=0))
+    assert abs(c["nees_mean"] - 6) < 0.25 and abs(c["nees_within_95"] - 0.95) < 0.015 and c["pairs"] == 4000
+    assert abs(c["nees_translation_mean"] - 3) < 0.15 and abs(c["nees_rotation_mean"] - 3) < 0.15
+    shrunk = covariance.copy()
+    shrunk[:3, :] /= 2
+    shrunk[:, :3] /= 2  # translation std halved
+    o = metrics.covariance_consistency(est, gt, np.repeat(shrunk[None], len(est), axis=0))
+    assert o["nees_translation_mean"] > 10 and o["nees_within_95"] < 0.8
+    assert abs(o["nees_rotation_mean"] - c["nees_rotation_mean"]) < 1e-9
+    assert metrics.covariance_consistency(est[:0], gt[:0], np.zeros((0, 6, 6)))["nees_mean"] is None

@@ -63,6 +63,9 @@ def test_model_row_files_and_model_info(model_path, kitti_root, tmp_path):
     assert doc["model"]["metadata"]["num_points"] == reg.num_points
     assert (out / "trajectory_tum.txt").is_file() and (out / "trajectory_kitti.txt").is_file()
     assert doc["pipeline"]["initial_guess"] == "auto" and doc["pipeline"]["refinement_threads"] == 1
+    consistency = m["pipeline"]["covariance"]  # the published covariances against the true errors
+    assert consistency["pairs"] == m["frames"] - 1 and consistency["nees_mean"] > 0
+    assert 0 <= consistency["nees_within_95"] <= 1
 
 
 def test_replay_runs_exactly_the_shared_pipeline(model_path, kitti_root, tmp_path):

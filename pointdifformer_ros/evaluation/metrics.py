@@ -22,6 +22,11 @@ the pose of scan k in scan k-1's frame, as the pipeline's ``Registration``):
   its RMSE looks moderate (``tx_corr`` is None when the true forward motion varies by < 5 cm).
 * ATE: RMSE of position residuals after the least-squares SE(3) (no scale) Umeyama alignment of
   the estimated positions to the ground-truth ones.
+* Covariance consistency (:func:`covariance_consistency`): NEES e^T S^-1 e of each pair's error
+  e = log(T_gt T_est^-1) (a left perturbation, (x, y, z, rx, ry, rz): the published covariance's
+  convention) under its covariance S. A calibrated covariance gives a mean of 6 (3 for the
+  translation and rotation parts alone) and 95 % of pairs within the chi-square bound; a mean far
+  above says the covariance is overconfident, far below underconfident.
 """
 from __future__ import annotations
 
@@ -31,8 +36,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
-from pointdifformer_ros.geometry import invert
+from pointdifformer_ros.geometry import invert, se3_log
 
 # The devkit's segment lengths (metres) and first-frame step (frames; "every second" at 10 Hz).
 KITTI_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
@@ -246,6 +252,24 @@ def motion_fit(est_rel: np.ndarray, gt_rel: np.ndarray) -> dict[str, float | Non
     if gt_x.std() > 0.05 and est_x.std() > 0:  # > 5 cm spread, else the correlation measures noise
         corr = float(np.corrcoef(est_x, gt_x)[0, 1])
     return {"tx_bias_cm": float(np.mean(est_x - gt_x) * 100.0), "tx_corr": corr}
+
+
+def covariance_consistency(est_rel: np.ndarray, gt_rel: np.ndarray,
+                           covariances: np.ndarray) -> dict[str, float | int | None]:
+    """NEES of relative motions (K, 4, 4) under their covariances (K, 6, 6); see the module docstring."""
+    keys = ("nees_mean", "nees_within_95", "nees_translation_mean", "nees_rotation_mean")
+    if not len(est_rel):
+        return {**{k: None for k in keys}, "pairs": 0}
+    errors = np.stack([se3_log(g @ invert(e)) for e, g in zip(est_rel, gt_rel)])
+
+    def nees(part: slice) -> np.ndarray:
+        block = covariances[:, part, part]
+        return np.einsum("ki,ki->k", errors[:, part], np.linalg.solve(block, errors[:, part, None])[..., 0])
+
+    full = nees(slice(0, 6))
+    return {"nees_mean": float(full.mean()), "nees_within_95": float(np.mean(full <= chi2.ppf(0.95, 6))),
+            "nees_translation_mean": float(nees(slice(0, 3)).mean()),
+            "nees_rotation_mean": float(nees(slice(3, 6)).mean()), "pairs": int(len(full))}
 
 
 class PeakMemory:

@@ -64,14 +64,23 @@ def format_robustness_table(levels: list[dict[str, object]]) -> str:
 
 
 def format_pipeline_stats(stats: dict[str, object]) -> str:
-    """One line: which initial guess won how often, map restarts, recoveries, degenerate scans."""
+    """One line: which initial guess won how often, map restarts, recoveries, degenerate scans, the
+    covariance's consistency."""
     cands = ", ".join(f"{k} {v}" for k, v in stats["candidates"].items() if k != "first")  # type: ignore[union-attr]
     rec = int(stats["recoveries"])  # type: ignore[arg-type]
     rec_ms = float(stats["recovery_ms"]) / rec if rec else 0.0  # type: ignore[arg-type]
     return (f"{MODEL_METHOD}: winning initial guess: {cands or '-'}; map restarts {stats['map_restarts']}; "
             f"recoveries {rec} ({rec_ms:.0f} ms each, mirrors refused {stats.get('mirrors', 0)}, cut by the time "
             f"limit {stats.get('recoveries_cut', 0)}); "
-            f"degenerate scans {stats['degenerate']}")
+            f"degenerate scans {stats['degenerate']}{_consistency(stats.get('covariance'))}")
+
+
+def _consistency(c: object) -> str:
+    if not isinstance(c, dict) or c.get("nees_mean") is None:
+        return ""
+    return (f"; covariance NEES mean {c['nees_mean']:.2f} (6 if calibrated; translation {c['nees_translation_mean']:.2f}, "
+            f"rotation {c['nees_rotation_mean']:.2f}, 3 each), {100 * c['nees_within_95']:.0f} % of pairs within "
+            f"the 95 % bound")
 
 
 def title_of(info: dict[str, object], perturbation: Perturbation) -> str:

@@ -52,12 +52,14 @@ class PipelineMethod:
         self.model_relatives: list[np.ndarray | None] = []
         self.model_ms: list[float] = []
         self.conditions: list[float] = []  # of the translation covariance, per refined scan
+        self.covariances: list[np.ndarray] = []  # of each kept scan's relative pose (previous frame)
 
     def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         result = self.pipeline.process(stamp, points, times)
         if result.first and result.event is not None:  # replay disables resets; a reset would break the chain
             raise ScanError(f"odometry reset: {result.event}")
         self.model_relatives.append(np.eye(4) if result.first else result.model_relative)
+        self.covariances.append(result.covariance)
         self.model_ms.append(sum(result.timings_ms.get(k, 0.0) for k in ("preprocess", "encode", "register")))
         if result.condition is not None:
             self.conditions.append(result.condition)
@@ -206,6 +208,11 @@ def run_all(names: list[str], make: Callable[[str], OdometryMethod], reader: Seq
             if method.conditions:  # how evenly the geometry constrains x, y, z (degenerate above 150)
                 stats["condition_median"] = float(np.median(method.conditions))
                 stats["condition_max"] = float(np.max(method.conditions))
+            if method.pipeline.config.refinement == "map" and len(run.poses) > 1:  # the published covariance
+                gt_kept = np.stack([gt[i] for i in run.indices])
+                stats["covariance"] = metrics.covariance_consistency(
+                    metrics.relative_motions(np.stack(run.poses)), metrics.relative_motions(gt_kept),
+                    np.stack(method.covariances[1:]))
             if method.pipeline.config.refinement == "map" and method.pipeline.config.uses_model and run.poses:
                 runs[MODEL_ONLY_METHOD] = method.model_run(run)
     ordered = {n: runs[n] for n in [MODEL_METHOD, MODEL_ONLY_METHOD, *names] if n in runs}
