@@ -171,18 +171,24 @@ def eager_split(config: dict[str, Any], n: int, device: str, repeats: int, preci
                        "cross_projections": t_proj, "cross_attention_per_direction": t_cross}}
 
 
-def _random_artifact(config: dict[str, Any] | None, n: int, out_dir: Path) -> Path:
+def _random_artifact(config: dict[str, Any] | None, n: int, out_dir: Path, devices: list[str],
+                     precision: str) -> Path:
+    """Seeded random weights exported with only the programs the workers on ``devices`` will run
+    (each precision costs a full export)."""
     import torch
 
+    from pointdifformer_ros.model.artifact import choose_precision
     from pointdifformer_ros.model.config import ModelConfig
-    from pointdifformer_ros.model.export import export_model
+    from pointdifformer_ros.model.export import PRECISIONS, export_model
     from pointdifformer_ros.model.pointdifformer import PointDifformer
 
+    path = out_dir / f"random_{n}.pt2"
+    needed = tuple({choose_precision({"precisions": list(PRECISIONS)}, path, d, precision) for d in devices})
     torch.manual_seed(0)
     cfg = ModelConfig.from_dict({**config, "num_points": n}) if config else ModelConfig(num_points=n)
     model = PointDifformer(cfg)
-    return export_model(model, out_dir / f"random_{n}.pt2", n,
-                        weights="random (seeded; latency does not depend on weight values)")
+    return export_model(model, path, n, weights="random (seeded; latency does not depend on weight values)",
+                        precisions=needed)
 
 
 def measure_pipeline(registrar: Any, raws: list[np.ndarray], warmup: int) -> dict[str, Any]:
@@ -261,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
                 path, weights = args.model, f"trained ({args.model})"
             else:
                 config = model_meta["config"] if model_meta else None
-                path = _random_artifact(config, n, Path(tmp))
+                path = _random_artifact(config, n, Path(tmp), devices, args.precision)
                 weights = "random (seeded; architecture of " + (str(args.model) if args.model else "the default config") + ")"
             for device in devices:
                 job = {"model": str(path), "device": device, "num_points": n, "threads": args.threads,
