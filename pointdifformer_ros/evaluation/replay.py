@@ -280,10 +280,11 @@ def run(args: argparse.Namespace) -> int:
                     velocity_step_gap=args.velocity_step_gap)
     config = replay_pipeline_config(None, args.seed, refine=RefinementConfig(num_threads=args.refinement_threads),
                                     **settings)
+    recorded = {**settings, "recovery_yaws_deg": list(args.recovery_yaws)}  # JSON: the settings as metrics.json keeps them
     registrar, model_pre, model_info = (None, None, None)
     if MODEL_METHOD in names and config.uses_model:  # before the input: a missing model fails before a demo simulation
         registrar, model_pre, model_info = _load_model(args)
-        model_info.update(settings, recovery_yaws_deg=list(args.recovery_yaws))
+        model_info.update(recorded)
     factory, input_info = _open_input(args)
     reader = factory()
     cuda = (args.device if registrar is None else registrar.device).startswith("cuda")
@@ -301,9 +302,9 @@ def run(args: argparse.Namespace) -> int:
     crop = args.crop_box or (PAPER_CROP_BOX if args.crop_region else None)
     base = Perturbation(noise_sigma=args.noise_sigma, crop_box=crop, drop_rate=args.drop_rate, knocks=args.knocks,
                         drop_frames=args.drop_frames)
-    pipeline = {**settings, "recovery_yaws_deg": list(args.recovery_yaws), "refinement_threads": args.refinement_threads}
+    pipeline = {**recorded, "refinement_threads": args.refinement_threads} if MODEL_METHOD in names else None
     header = {"input": {**input_info, "perturbation": base.describe(), "seed": args.seed}, "model": model_info,
-              "pipeline": pipeline if MODEL_METHOD in names else None}
+              "pipeline": pipeline}
 
     if args.robustness:
         return _run_robustness(names, make, reader, base, header, out, args)

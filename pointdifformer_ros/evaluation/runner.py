@@ -182,9 +182,14 @@ def evaluate_run(run: MethodRun, gt: list[np.ndarray]) -> dict[str, object]:
     return out
 
 
-def pair_errors_of(run: MethodRun, gt: list[np.ndarray]) -> metrics.PairErrors:
+def relative_pairs(run: MethodRun, gt: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(estimated, true) relative motions between the run's consecutive kept frames."""
     gt_kept = np.stack([gt[i] for i in run.indices])
-    return metrics.pair_errors(metrics.relative_motions(np.stack(run.poses)), metrics.relative_motions(gt_kept))
+    return metrics.relative_motions(np.stack(run.poses)), metrics.relative_motions(gt_kept)
+
+
+def pair_errors_of(run: MethodRun, gt: list[np.ndarray]) -> metrics.PairErrors:
+    return metrics.pair_errors(*relative_pairs(run, gt))
 
 
 def run_all(names: list[str], make: Callable[[str], OdometryMethod], reader: SequenceReader,
@@ -209,10 +214,8 @@ def run_all(names: list[str], make: Callable[[str], OdometryMethod], reader: Seq
                 stats["condition_median"] = float(np.median(method.conditions))
                 stats["condition_max"] = float(np.max(method.conditions))
             if method.pipeline.config.refinement == "map" and len(run.poses) > 1:  # the published covariance
-                gt_kept = np.stack([gt[i] for i in run.indices])
-                stats["covariance"] = metrics.covariance_consistency(
-                    metrics.relative_motions(np.stack(run.poses)), metrics.relative_motions(gt_kept),
-                    np.stack(method.covariances[1:]))
+                stats["covariance"] = metrics.covariance_consistency(*relative_pairs(run, gt),
+                                                                     np.stack(method.covariances[1:]))
             if method.pipeline.config.refinement == "map" and method.pipeline.config.uses_model and run.poses:
                 runs[MODEL_ONLY_METHOD] = method.model_run(run)
     ordered = {n: runs[n] for n in [MODEL_METHOD, MODEL_ONLY_METHOD, *names] if n in runs}
