@@ -15,6 +15,7 @@ INSTALL_REQUIRES = [
     "torch>=2.9",
     "torchdiffeq>=0.2.3",
     "rosbags>=0.10",
+    "apsw>=3.40",  # rosbags' own SQLite binding; the reader of damaged sqlite3 bags uses it directly
     "PyYAML>=6.0",
     "tqdm>=4.64",
     "kiss-icp>=1.0",  # the default map refinement (refinement: map)
@@ -24,7 +25,7 @@ EXTRAS_REQUIRE = {
     "sim": ["trimesh>=4.0", "embreex>=4.4"],  # pointdifformer simulate (and the embedded demo)
     "baselines": ["genz-icp>=0.3"],  # replay --baseline genz-icp (kiss-icp and icp need only the core)
     "plots": ["matplotlib>=3.5"],  # replay's PNG plots
-    "test": ["pytest>=8", "evo>=1.28"],
+    "test": ["pytest>=8", "evo>=1.28", "gtsam>=4.3"],  # gtsam: reads replay's pose graph back
 }
 EXTRAS_REQUIRE["all"] = sorted({r for name in ("sim", "baselines", "plots") for r in EXTRAS_REQUIRE[name]})
 

@@ -25,6 +25,7 @@ PARAMETER_ARGUMENTS = {
     "device": ("device", "str"),
     "refinement": ("refinement", "str"),
     "initial_guess": ("initial_guess", "str"),
+    "model_schedule": ("model_schedule", "str"),
     "odom_frame": ("odom_frame", "str"),
     "base_frame": ("base_frame", "str"),
     "lidar_frame": ("lidar_frame", "str"),

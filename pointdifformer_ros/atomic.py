@@ -13,7 +13,7 @@ import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, BinaryIO, Callable, Iterator
+from typing import Any, BinaryIO, Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -88,14 +88,32 @@ def atomic_write_json(path: str | os.PathLike, doc: Any) -> Path:
     return atomic_write_text(path, json.dumps(jsonable(doc), indent=2, allow_nan=False) + "\n")
 
 
-def check_output_dir(path: str | os.PathLike, overwrite: bool = False) -> Path:
+def check_apart(path: str | os.PathLike, inputs: Iterable[str | os.PathLike | None]) -> None:
+    """UserError when the output ``path`` is one of ``inputs`` (None: not given), lies inside one or
+    contains one, links resolved: writing it (or replacing it with ``--overwrite``) would touch the input."""
+    out = Path(os.path.realpath(path))
+    for given in inputs:
+        if given is None:
+            continue
+        source = Path(os.path.realpath(given))
+        if source == out:
+            raise UserError(f"output {path} is the input itself; choose another output path")
+        if out in source.parents:
+            raise UserError(f"output {path} contains the input {given}; choose another output path")
+        if source in out.parents:
+            raise UserError(f"output {path} lies inside the input {given}; choose another output path")
+
+
+def check_output_dir(path: str | os.PathLike, overwrite: bool = False,
+                     inputs: Iterable[str | os.PathLike | None] = ()) -> Path:
     """``path`` (absolute) if a tool may write its output folder there; UserError otherwise. Touches nothing.
 
     An existing ``path`` is accepted only with ``overwrite``, only when it is a folder holding
     :data:`OUTPUT_MARKER`, and never when it is the current directory, one of its parents or the
-    home directory. The nearest existing parent must be a folder this process can write in
-    (probed by creating and removing an empty folder), so a doomed run fails before it starts.
+    home directory. It must be apart from every one of ``inputs`` (:func:`check_apart`), and its
+    nearest existing parent a folder this process can write in.
     """
+    check_apart(path, inputs)
     path = Path(os.path.abspath(path))
     if path.is_symlink():
         raise UserError(f"{path} is a symbolic link; give the folder itself, or another path")
@@ -111,6 +129,26 @@ def check_output_dir(path: str | os.PathLike, overwrite: bool = False) -> Path:
         if not (path / OUTPUT_MARKER).is_file():
             raise UserError(f"{path} was not written by pointdifformer (it has no {OUTPUT_MARKER}); "
                             f"--overwrite replaces only the tools' own output: choose another path")
+    _check_writable_parent(path)
+    return path
+
+
+def check_output_file(path: str | os.PathLike, suffix: str) -> Path:
+    """``path`` (absolute) if a tool may write its output file there (atomically, replacing a file);
+    UserError otherwise. Touches nothing: the name must end in ``suffix``, ``path`` must not be a
+    folder, and its nearest existing parent must be a folder this process can write in."""
+    path = Path(os.path.abspath(path))
+    if path.is_dir():
+        raise UserError(f"{path} is a folder; give the {suffix} file to write, e.g. {path / ('out' + suffix)}")
+    if path.suffix.lower() != suffix:
+        raise UserError(f"{path}: the name must end in {suffix}")
+    _check_writable_parent(path)
+    return path
+
+
+def _check_writable_parent(path: Path) -> None:
+    """UserError unless the nearest existing parent of ``path`` is a folder this process can write in
+    (probed by creating and removing an empty folder), so a doomed run fails before it starts."""
     parent = path.parent
     while not parent.exists() and not parent.is_symlink():
         parent = parent.parent
@@ -120,7 +158,6 @@ def check_output_dir(path: str | os.PathLike, overwrite: bool = False) -> Path:
         os.rmdir(tempfile.mkdtemp(prefix=".pointdifformer-probe-", dir=parent))
     except OSError as exc:
         raise UserError(f"cannot write {path}: {parent} is not writable ({exc.strerror or exc})") from None
-    return path
 
 
 @contextmanager

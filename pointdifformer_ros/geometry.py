@@ -31,9 +31,9 @@ def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix, w >= 0."""
+    """Unit quaternion (x, y, z, w) of a rotation matrix (or a stack, (..., 3, 3) -> (..., 4)), w >= 0."""
     q = Rotation.from_matrix(rotation).as_quat()
-    return q if q[3] >= 0 else -q
+    return np.where(q[..., 3:] < 0, -q, q)
 
 
 def rotation_from_quaternion(xyzw: np.ndarray) -> np.ndarray:
@@ -94,15 +94,16 @@ def lidar_to_base(pose_lidar: np.ndarray, base_to_lidar: np.ndarray) -> np.ndarr
 
 
 def adjoint(pose: np.ndarray) -> np.ndarray:
-    """6x6 adjoint of a pose for twists ordered (v, w) — ROS covariance order (x, y, z, rx, ry, rz).
+    """6x6 adjoint of a pose (or a stack, (..., 4, 4) -> (..., 6, 6)) for twists ordered (v, w) — ROS
+    covariance order (x, y, z, rx, ry, rz).
 
     A right perturbation exp(xi) of T in frame a becomes exp(Ad_E xi) after E T E^-1.
     """
-    r, t = pose[:3, :3], pose[:3, 3]
-    ad = np.zeros((6, 6))
-    ad[:3, :3] = r
-    ad[:3, 3:] = skew(t) @ r
-    ad[3:, 3:] = r
+    r, t = pose[..., :3, :3], pose[..., :3, 3]
+    ad = np.zeros(r.shape[:-2] + (6, 6))
+    ad[..., :3, :3] = r
+    ad[..., :3, 3:] = skew(t) @ r
+    ad[..., 3:, 3:] = r
     return ad
 
 

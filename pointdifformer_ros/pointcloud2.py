@@ -266,8 +266,9 @@ def relative_time(values: np.ndarray, stamp_ns: int) -> np.ndarray:
 def read_scan(msg: Any, stamp: float | None = None) -> ScanFields:
     """x, y, z (+ intensity, ring, per-point time when present) of a PointCloud2 scan.
 
-    Rows where x, y or z is NaN/Inf are dropped from every returned array; a NaN intensity or
-    time stays (the point is still a point), so ``intensity`` and ``time`` may hold NaN.
+    Rows where x, y or z is NaN/Inf (as float32: a float64 coordinate beyond its range too) are
+    dropped from every returned array; a NaN intensity or time stays (the point is still a point),
+    so ``intensity`` and ``time`` may hold NaN. A float ring that is NaN or out of range reads 0.
     Intensity is read from ``intensity``/``reflectivity``/``i``, ring from ``ring``, time from
     ``time``/``t``/``timestamp`` (any numeric type, see :func:`relative_time`).
     stamp: the scan stamp in seconds; default the header stamp.
@@ -290,20 +291,32 @@ def read_scan(msg: Any, stamp: float | None = None) -> ScanFields:
     else:
         whole, nanosec = sec_to_stamp_parts(stamp)
         stamp_ns = whole * NS_PER_S + nanosec
-    mask = _finite_mask({axis: cols[axis] for axis in ("x", "y", "z")}, 1)
-    if mask is not None and mask.all():
+    xyz = np.empty((cols["x"].shape[0], 3), dtype=np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32's range becomes Inf, dropped below
+        for i, axis in enumerate(("x", "y", "z")):
+            xyz[:, i] = cols[axis]
+    mask = np.isfinite(xyz).all(axis=1)  # after the cast: what the odometry would get
+    if mask.all():
         mask = None
 
     def pick(column: np.ndarray) -> np.ndarray:
         return column if mask is None else column[mask]
 
-    xyz = np.empty((cols["x"].shape[0] if mask is None else int(mask.sum()), 3), dtype=np.float32)
-    for i, axis in enumerate(("x", "y", "z")):
-        xyz[:, i] = pick(cols[axis])
-    intensity = None if intensity_name is None else pick(cols[intensity_name]).astype(np.float32)
-    ring = None if ring_name is None else pick(cols[ring_name]).astype(np.uint16)
+    if mask is not None:
+        xyz = xyz[mask]
+    with np.errstate(over="ignore"):  # an intensity beyond float32's range is Inf, like a NaN one it stays
+        intensity = None if intensity_name is None else pick(cols[intensity_name]).astype(np.float32)
+    ring = None if ring_name is None else _ring(pick(cols[ring_name]))
     time = None if time_name is None else relative_time(pick(cols[time_name]), stamp_ns)
     return ScanFields(xyz=xyz, intensity=intensity, ring=ring, time=time, stamp=stamp_ns / NS_PER_S)
+
+
+def _ring(column: np.ndarray) -> np.ndarray:
+    """Ring numbers as uint16: a float ring that is not finite or outside [0, 65535] becomes 0 (no ring)."""
+    if column.dtype.kind != "f":
+        return column.astype(np.uint16)
+    valid = np.isfinite(column) & (column >= 0) & (column <= np.iinfo(np.uint16).max)
+    return np.where(valid, column, 0).astype(np.uint16)
 
 
 # --------------------------------------------------------------------------- writing

@@ -21,7 +21,8 @@ import numpy as np
 
 
 def run_rounds(scans: list[np.ndarray], model: str | None, rounds: int, register_threads: int | None,
-               model_threads: int, initial_guess: str = "auto", refinement_threads: int = 1) -> dict:
+               model_threads: int, initial_guess: str = "auto", refinement_threads: int = 1,
+               model_schedule: str = "on_demand") -> dict:
     """Per-scan wall times (ms) of the default pipeline and of KISS-ICP (on ``refinement_threads`` too:
     KISS-ICP's thread limit is per process), and the pipeline's stages."""
     from pointdifformer_ros.evaluation.baselines import KissConfig, ScanToMapOdometry
@@ -30,7 +31,7 @@ def run_rounds(scans: list[np.ndarray], model: str | None, rounds: int, register
     from pointdifformer_ros.odometry.refinement import RefinementConfig
 
     registrar = load_registrar(model, load=False)
-    options = {"model_threads": model_threads, "initial_guess": initial_guess,
+    options = {"model_threads": model_threads, "initial_guess": initial_guess, "model_schedule": model_schedule,
                "refine": RefinementConfig(num_threads=refinement_threads)}
     if register_threads is not None:  # left out: the checkout's default
         options["model_register_threads"] = register_threads
@@ -66,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model-threads", type=int, default=1)
     parser.add_argument("--initial-guess", choices=("auto", "model", "velocity"), default="auto",
                         help="velocity: the refinement alone (no model pass)")
+    parser.add_argument("--model-schedule", choices=("on_demand", "every_scan"), default="on_demand",
+                        help="when the model registers a pair (default on_demand)")
     parser.add_argument("--refinement-threads", type=int, default=1,
                         help="threads of the refinement, and of KISS-ICP beside it (default 1)")
     parser.add_argument("--out", type=Path, default=None, help="write every scan's times here (JSON)")
@@ -79,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         scans = [read_bin(f, 4)[:, :3].copy() for f in files]
         result = run_rounds(scans, args.model, args.rounds, args.register_threads, args.model_threads,
-                            args.initial_guess, args.refinement_threads)
+                            args.initial_guess, args.refinement_threads, args.model_schedule)
     except UserError as exc:  # a bad model file or setting: one line, not a traceback
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -1,8 +1,14 @@
-"""The model step in its own process: the same answers as in this process, errors that arrive as they would."""
+"""The model in its own process: the same answers as in this process, whenever they are computed; scans
+that travel whole; errors that arrive as they would; a quiet exit when its parent goes."""
 from __future__ import annotations
 
 import os
+import signal
+import socket
+import subprocess
+import sys
 import time
+from multiprocessing.connection import Connection
 
 import numpy as np
 import pytest
@@ -10,8 +16,8 @@ import torch
 
 from pointdifformer_ros.errors import ScanError, UserError
 from pointdifformer_ros.model.runtime import load_registrar
-from pointdifformer_ros.model.worker import (LocalModel, ModelProcess, PointChannel, model_step, register_threads,
-                                             torch_threads)
+from pointdifformer_ros.model.store import ScanStore
+from pointdifformer_ros.model.worker import LocalModel, ModelProcess, ModelProcessError, ScanChannel, register_threads
 from pointdifformer_ros.registration import Registration
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 from pointdifformer_ros.simulator.simulate import SimConfig, simulate_sequence
@@ -35,39 +41,70 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
+def _pair(executor, frames, pre, first=0, second=1, passes=1):
+    """(handle of the first scan, the registration of the second to it)."""
+    a = executor.submit(frames[first].points, pre, [0], None)
+    b = executor.submit(frames[second].points, pre, [0], a)
+    return a, executor.request(a, b, passes)()
+
+
 def test_the_process_answers_as_this_process_does(frames, registrar, one_thread):
     local, child = LocalModel(registrar), ModelProcess(str(registrar.path), "cpu", "float32", threads=1)
     try:
         pre = registrar.preprocess
-        previous = {}
+        first, answers = {}, {}
         for name, executor in (("local", local), ("child", child)):
-            first = executor.start(frames[0].points, pre, [0], None)()
-            assert first.relative is None
-            second = executor.start(frames[1].points, pre, [0], first.handle)()
-            previous[name] = (first.handle, second)
-        a, b = previous["local"][1], previous["child"][1]
+            first[name], answers[name] = _pair(executor, frames, pre)
+        a, b = answers["local"], answers["child"]
         np.testing.assert_allclose(a.relative, b.relative, atol=1e-5)
         assert a.quality == pytest.approx(b.quality, abs=1e-5)
-        assert set(b.timings_ms) == {"preprocess", "encode", "register"}
+        assert set(b.timings_ms) == {"preprocess", "encode", "register"}  # both scans encoded for this pair
 
         # a scan that fails there fails here, and the chain's previous scan is still there after it
-        pending = child.start(np.zeros((5, 3)), pre, [0], previous["child"][0])
+        bad = child.submit(np.zeros((5, 3)), pre, [0], first["child"])
         with pytest.raises(ScanError, match="min_points"):
-            pending()
-        again = child.start(frames[1].points, pre, [0], previous["child"][0])()
-        np.testing.assert_allclose(again.relative, b.relative, atol=1e-6)
-        hypotheses = list(child.hypotheses(frames[1].points, pre, 0, [0.0, 90.0], previous["child"][0]))
+            child.request(first["child"], bad)()
+        again = child.submit(frames[1].points, pre, [0], first["child"])
+        repeat = child.request(first["child"], again)()
+        np.testing.assert_allclose(repeat.relative, b.relative, atol=1e-6)
+        assert set(repeat.timings_ms) == {"preprocess", "encode", "register"}  # only the new scan was encoded
+        hypotheses = list(child.hypotheses(again, first["child"], [0.0, 90.0]))
         assert [yaw for yaw, _ in hypotheses] == [0.0, 90.0]
-        np.testing.assert_allclose(hypotheses[0][1], next(local.hypotheses(frames[1].points, pre, 0, [0.0],
-                                                                           previous["local"][0]))[1], atol=1e-5)
+        here = local.submit(frames[1].points, pre, [0], first["local"])
+        np.testing.assert_allclose(hypotheses[0][1], next(local.hypotheses(here, first["local"], [0.0]))[1],
+                                   atol=1e-5)
+        with pytest.raises(ScanError, match="holds no scan"):  # dropped: only the kept scan and the newest stay
+            child.request(bad, again)()
     finally:
         child.close()
-    with pytest.raises(RuntimeError, match="model process has stopped"):
-        child.start(frames[2].points, registrar.preprocess, [0], None)
+    with pytest.raises(ModelProcessError, match="model process has stopped"):
+        _pair(child, frames, registrar.preprocess)
+
+
+def test_a_scan_waits_here_until_a_pair_needs_it_and_encoding_ahead_answers_alike(frames, registrar, one_thread):
+    """Without encode_ahead nothing travels per scan; with it the process encodes while idle. Either way,
+    on the same threads, a pair's answer is the same to the bit."""
+    lazy = ModelProcess(str(registrar.path), "cpu", "float32", threads=1)
+    ahead = ModelProcess(str(registrar.path), "cpu", "float32", threads=1, encode_ahead=True)
+    pre = registrar.preprocess
+    try:
+        handles = {}
+        for name, executor in (("lazy", lazy), ("ahead", ahead)):
+            handles[name] = [executor.submit(frames[0].points, pre, [0], None)]
+            handles[name].append(executor.submit(frames[1].points, pre, [0], handles[name][0]))
+        assert set(lazy._unsent) == set(handles["lazy"]) and not ahead._unsent
+        time.sleep(1.0)  # the process encodes the newest scan, then the kept one
+        answers = {name: executor.request(*handles[name])() for name, executor in (("lazy", lazy), ("ahead", ahead))}
+    finally:
+        lazy.close()
+        ahead.close()
+    assert set(answers["ahead"].timings_ms) == {"register"}  # both were encoded before the pair was asked for
+    assert set(answers["lazy"].timings_ms) == {"preprocess", "encode", "register"}
+    np.testing.assert_array_equal(answers["lazy"].relative, answers["ahead"].relative)
 
 
 def test_a_killed_model_process_is_started_again_and_the_odometry_goes_on(frames, registrar):
-    pipeline = OdometryPipeline(registrar, PipelineConfig(preprocess=registrar.preprocess))
+    pipeline = OdometryPipeline(registrar, PipelineConfig(preprocess=registrar.preprocess, model_schedule="every_scan"))
     try:
         steps = [pipeline.process(f.stamp, f.points, f.time) for f in frames[:2]]
         pipeline._model._process.kill()  # out of memory, say
@@ -77,7 +114,7 @@ def test_a_killed_model_process_is_started_again_and_the_odometry_goes_on(frames
         pipeline.close()
     assert pipeline.stats.model_restarts == 1 and pipeline.stats.resets == 0
     assert not any(s.first for s in steps[1:]) and steps[2].model_relative is None  # the velocity guess went on
-    assert steps[-1].model_relative is not None  # the new process has the previous scan's encodings again
+    assert steps[-1].model_relative is not None  # the new process has the previous scan again
 
 
 def test_with_the_model_as_the_only_guess_a_lost_process_restarts_the_chain(frames, registrar):
@@ -105,7 +142,8 @@ def test_the_pipeline_runs_the_model_beside_the_refinement(frames, registrar, on
     poses = {}
     for in_child in (True, False):
         lazy = load_registrar(precision="float32", load=False)
-        pipeline = OdometryPipeline(lazy, PipelineConfig(model_process=in_child, preprocess=registrar.preprocess))
+        pipeline = OdometryPipeline(lazy, PipelineConfig(model_process=in_child, preprocess=registrar.preprocess,
+                                                         model_schedule="every_scan", model_register_threads=1))
         assert isinstance(pipeline._model, ModelProcess if in_child else LocalModel)
         assert lazy.loaded is not in_child  # loaded where it runs, once, at startup
         try:
@@ -155,58 +193,62 @@ class ThreadsSeen:
         return Registration(np.eye(3), np.zeros(3), 1.0, True)
 
 
-def test_the_registration_runs_on_the_threads_given_once_the_scan_is_encoded(frames, one_thread):
+def test_scans_are_encoded_once_as_set_and_registered_on_the_threads_given(frames, one_thread):
     seen = ThreadsSeen()
     pre = load_registrar(precision="float32", load=False).preprocess
-    first = model_step(seen, frames[0].points, pre, [0], None, register_threads=2)[0]
-    model_step(seen, frames[1].points, pre, [0], first, passes=2, register_threads=2)
+    store = ScanStore(seen, register_threads=2)
+    store.add(1, frames[0].points, pre, [0], None)
+    store.add(2, frames[1].points, pre, [0], 1)
+    store.register(1, 2, passes=2)
     assert seen.seen == [("encode", 1), ("encode", 1), ("register", 2), ("encode", 2), ("register", 2)]
     assert torch.get_num_threads() == 1  # restored
     seen.seen.clear()
-    model_step(seen, frames[1].points, pre, [0], first, register_threads=None)
-    assert seen.seen == [("encode", 1), ("register", 1)]
+    store.register(1, 2)  # both already encoded
+    assert seen.seen == [("register", 2)]
+    assert not store.work()  # nothing to encode ahead unless asked to
 
 
 def test_the_process_answers_to_the_bit_however_long_it_is_left_waiting(frames, registrar, one_thread):
     """Taken at once or a second later (the refinement still running), the process registers on the same
-    threads, so the answer is the same to the last bit, and the same as model_step's here on those threads
+    threads, so the answer is the same to the last bit, and the same as a ScanStore's here on those threads
     (one and two threads differ in the last bit: the pose must not follow timing)."""
     child = ModelProcess(str(registrar.path), "cpu", "float32", threads=1, register_threads=2)
     pre = registrar.preprocess
     try:
-        first = child.start(frames[0].points, pre, [0], None)()
-        waited = child.start(frames[1].points, pre, [0], first.handle)()
-        first = child.start(frames[0].points, pre, [0], None)()
-        pending = child.start(frames[1].points, pre, [0], first.handle)
+        _, waited = _pair(child, frames, pre)
+        first = child.submit(frames[0].points, pre, [0], None)
+        second = child.submit(frames[1].points, pre, [0], first)
+        pending = child.request(first, second)
         time.sleep(1.0)
         busy = pending()
-        yaws = next(child.hypotheses(frames[1].points, pre, 0, [30.0], first.handle))[1]
+        yaws = next(iter(child.hypotheses(second, first, [30.0])))[1]
     finally:
         child.close()
     np.testing.assert_array_equal(busy.relative, waited.relative)
-    here_first = model_step(registrar, frames[0].points, pre, [0], None)[0]
-    here = model_step(registrar, frames[1].points, pre, [0], here_first, register_threads=2)[1]
-    np.testing.assert_array_equal(waited.relative, here)
-    local = LocalModel(registrar)
-    with torch_threads(2):
-        here_yaws = next(local.hypotheses(frames[1].points, pre, 0, [30.0], here_first))[1]
-    np.testing.assert_array_equal(yaws, here_yaws)
+    store = ScanStore(registrar, register_threads=2)
+    store.add(1, frames[0].points, pre, [0], None)
+    store.add(2, frames[1].points, pre, [0], 1)
+    np.testing.assert_array_equal(waited.relative, store.register(1, 2).relative)
+    np.testing.assert_array_equal(yaws, next(store.hypotheses(2, 1, [30.0]))[1])
 
 
 def test_hypotheses_arrive_one_by_one_and_a_stream_closed_early_leaves_the_process_in_step(frames, registrar,
                                                                                           one_thread):
-    """The recovery refines each hypothesis as it arrives and may stop early (its time limit): closing the
-    stream stops the model process, and what it found before the stop does not reach the next request."""
+    """The recovery refines each hypothesis as it arrives and may stop early (its time limit), or before
+    it reads any: closing the stream stops the model process, and what it found before the stop does not
+    reach the next request."""
     child = ModelProcess(str(registrar.path), "cpu", "float32", threads=1)
     pre, yaws = registrar.preprocess, [0.0, 30.0, 60.0, 90.0, 180.0]
     try:
-        first = child.start(frames[0].points, pre, [0], None)()
-        whole = list(child.hypotheses(frames[1].points, pre, 0, yaws, first.handle))
-        stream = child.hypotheses(frames[1].points, pre, 0, yaws, first.handle)
+        first = child.submit(frames[0].points, pre, [0], None)
+        current = child.submit(frames[1].points, pre, [0], first)
+        whole = list(child.hypotheses(current, first, yaws))
+        stream = child.hypotheses(current, first, yaws)
         assert next(stream)[0] == 0.0
         stream.close()
-        step = child.start(frames[1].points, pre, [0], first.handle)()
-        again = list(child.hypotheses(frames[1].points, pre, 0, yaws[:2], first.handle))
+        child.hypotheses(current, first, yaws).close()  # never read
+        step = child.request(first, current)()
+        again = list(child.hypotheses(current, first, yaws[:2]))
     finally:
         child.close()
     assert [yaw for yaw, _ in whole] == yaws
@@ -222,11 +264,11 @@ def test_model_passes_run_alike_in_the_process_and_move_the_estimate(frames, reg
     pre, answers = registrar.preprocess, {}
     try:
         for name, executor in (("local", local), ("child", child)):
-            first = executor.start(frames[0].points, pre, [0], None)()
             for passes in (1, 2):
-                answers[name, passes] = executor.start(frames[2].points, pre, [0], first.handle, passes)().relative
-                first = executor.start(frames[0].points, pre, [0], None)()  # the child keeps only the last two
-            answers[name, "yaws"] = list(executor.hypotheses(frames[2].points, pre, 0, [0.0, 30.0], first.handle, 2))
+                first, answer = _pair(executor, frames, pre, 0, 2, passes)
+                answers[name, passes] = answer.relative
+            current = executor.submit(frames[2].points, pre, [0], first)
+            answers[name, "yaws"] = list(executor.hypotheses(current, first, [0.0, 30.0], 2))
     finally:
         child.close()
     np.testing.assert_allclose(answers["child", 2], answers["local", 2], atol=1e-5)
@@ -237,22 +279,42 @@ def test_model_passes_run_alike_in_the_process_and_move_the_estimate(frames, reg
     assert np.abs(answers["local", 2][:3, 3] - answers["local", 1][:3, 3]).max() > 1e-3
 
 
-@pytest.mark.parametrize("shared", [True, False])
-def test_scans_reach_the_model_process_whole_through_shared_memory_or_the_socket(shared):
-    """A scan written into the channel reads back bit for bit (x, y, z and any further columns, larger
-    scans growing the memory), and reading copies it: the next scan may overwrite the memory."""
-    sender = PointChannel.create() if shared else PointChannel(None)
-    receiver = PointChannel(os.dup(sender.fd) if shared else None)  # the model process's own descriptor
+def test_scans_travel_whole_each_in_its_own_memory_and_a_later_one_overwrites_none():
+    """A scan sent reads back bit for bit (x, y, z of any dtype and columns, an empty one too), and sending
+    the next scan before the first is read changes nothing of the first: the sender never waits."""
+    ours, theirs = socket.socketpair()
+    sender = ScanChannel(socket.socket(fileno=os.dup(ours.fileno())))
+    receiver = ScanChannel(socket.socket(fileno=os.dup(theirs.fileno())))
+    conn_out, conn_in = Connection(ours.detach()), Connection(theirs.detach())
     rng = np.random.default_rng(3)
+    scans = [rng.normal(size=(n, columns)).astype(dtype)
+             for n, columns, dtype in ((1000, 4, np.float32), (50_000, 3, np.float32), (2000, 3, np.float64), (0, 3, np.float32))]
     try:
-        for n, columns, dtype in ((1000, 4, np.float32), (50_000, 3, np.float32), (2000, 3, np.float64)):
-            scan = rng.normal(size=(n, columns)).astype(dtype)
-            got = receiver.read(sender.write(scan))
-            assert got.dtype == np.float32 and got.shape[0] == n
-            assert np.array_equal(got[:, :3], scan[:, :3].astype(np.float32))
-            if shared:
-                sender.write(np.zeros_like(scan, dtype=np.float32))
-                assert np.array_equal(got[:, :3], scan[:, :3].astype(np.float32))
+        for k, scan in enumerate(scans):  # all sent before any is read
+            sender.send(conn_out, ("scan", k), scan)
+        for k, scan in enumerate(scans):
+            message = conn_in.recv()
+            got = receiver.receive(message[-1])
+            assert message[:2] == ("scan", k) and got.dtype == np.float32 and got.shape == (len(scan), 3)
+            assert np.array_equal(got, scan[:, :3].astype(np.float32))
     finally:
-        receiver.close()
-        sender.close()
+        for item in (sender.sock, receiver.sock, conn_out, conn_in):
+            item.close()
+
+
+def test_ctrl_c_ends_replay_and_its_model_process_quietly(tmp_path):
+    """Ctrl-C reaches the whole process group: replay says 'interrupted' (130) and the model process, its
+    parent gone, exits without a traceback."""
+    from pointdifformer_ros.cli import main
+
+    assert main(["simulate", "--preset", "urban", "--sensor", "hdl64", "--frames", "60", "--seed", "5",
+                 "--out", str(tmp_path / "seq")]) == 0
+    process = subprocess.Popen([sys.executable, "-m", "pointdifformer_ros.cli", "replay", str(tmp_path / "seq"),
+                                "--knocks", "22.5,2.5", "--no-progress"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    time.sleep(6.0)  # the model process loaded and registering
+    os.killpg(process.pid, signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    text = err.decode()
+    assert process.returncode == 130 and "Traceback" not in text and "BrokenPipe" not in text, text
+    assert text.strip().splitlines()[-1] == "pointdifformer replay: interrupted"

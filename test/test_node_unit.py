@@ -180,9 +180,12 @@ def test_params_file_loads_through_rcl_to_the_defaults(ros):
     ({"base_to_lidar": [0.0] * 6}, "base_to_lidar must have 7 numbers"),
     ({"base_to_lidar": [0.0] * 7}, "base_to_lidar quaternion"),
     ({"base_to_lidar": [0.0, 0.0, float("nan"), 0.0, 0.0, 0.0, 1.0]}, "non-finite"),
-    ({"odom_frame": "base_link"}, "must differ"),
+    ({"odom_frame": "base_link", "base_frame": "base_link"}, "must differ"),
     ({"base_frame": "/base_link"}, "leading '/'"),
-    ({"base_frame": ""}, "base_frame must not be empty"),
+    ({"odom_frame": ""}, "odom_frame must not be empty"),
+    ({"base_frame": "odom"}, "odom_frame and base_frame are both 'odom'"),
+    ({"lidar_frame": "odom"}, "odom_frame and lidar_frame are both 'odom'"),
+    ({"base_to_lidar": [0.0] * 6 + [1.0]}, "base_to_lidar is the LiDAR's pose in base_frame: set base_frame too"),
     ({"covariance_mode": "learned"}, "covariance_mode must be one of estimate, quality, constant"),
     ({"queue_size": 0}, "queue_size must be in [1, 1000]"),
     ({"num_points": 1024.5}, "num_points must be a int"),
@@ -220,7 +223,7 @@ def test_refinement_threads_reach_the_refinement():
 
 def test_quaternion_close_to_unit_is_normalised():
     q = np.array([0.0, 0.0, 0.3827, 0.9239]) * 1.004
-    settings = NodeSettings.from_values({"base_to_lidar": [0.0, 0.0, 0.0, *q.tolist()]})
+    settings = NodeSettings.from_values({"base_to_lidar": [0.0, 0.0, 0.0, *q.tolist()], "base_frame": "base_link"})
     r = settings.base_to_lidar[:3, :3]
     assert np.allclose(r @ r.T, np.eye(3), atol=1e-12)
 
@@ -335,7 +338,8 @@ def test_covariance_is_the_registration_covariance_carried_into_base_frame(ros):
     column with expm/logm (not the code's formula), and the covariance must be Ad C Ad^T."""
     lidar_step = _se3(np.array([1.0, 0.1, 0.0, 0.0, 0.0, 0.05]))
     quality = 0.6
-    node = _node(ros, ScriptedRegistrar([lidar_step], quality=quality), base_to_lidar=EXTRINSIC_LIST)
+    node = _node(ros, ScriptedRegistrar([lidar_step], quality=quality), base_to_lidar=EXTRINSIC_LIST,
+                 base_frame="base_link")
     try:
         node.process_cloud(_cloud(0))
         out = node.process_cloud(_cloud(1))
@@ -419,7 +423,7 @@ def test_body_twist_small_rotation_branch_and_bad_dt():
 def test_missing_extrinsic_publishes_nothing_and_warns(ros, monkeypatch):
     monkeypatch.setattr(node_module, "_import_tf2", lambda: None)
     registrar = ScriptedRegistrar()
-    node = _node(ros, registrar)  # base_link vs the cloud's "lidar", no base_to_lidar, no tf2_ros
+    node = _node(ros, registrar, base_frame="base_link")  # vs the cloud's "lidar", no base_to_lidar, no tf2_ros
     published = []
     monkeypatch.setattr(node, "publish", published.append)
     warnings = []
@@ -473,7 +477,7 @@ def test_tf_broadcast_and_extrinsic_from_tf(ros, monkeypatch, invert_tf):
     fake = _FakeTf2({("base_link", "lidar"): tf})
     monkeypatch.setattr(node_module, "_import_tf2", lambda: fake)
     step = _se3(np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.1]))
-    node = _node(ros, ScriptedRegistrar([step]), invert_tf=invert_tf)
+    node = _node(ros, ScriptedRegistrar([step]), invert_tf=invert_tf, base_frame="base_link")
     try:
         outs = [node.process_cloud(_cloud(k)) for k in range(3)]
         for out in outs:
@@ -646,16 +650,17 @@ def test_worker_keeps_the_latest_scan_under_a_flood(ros):
 
 
 def test_latency_counts_from_the_callback_not_from_the_worker(ros):
-    """A scan that waited 0.5 s in the queue reports 0.5 s more latency than processing time."""
+    """Scans that waited 0.5 s in the queue report 0.5 s more latency than processing time."""
     node = _node(ros, ScriptedRegistrar(delay=0.02), base_frame="lidar")
     node.publish = lambda outputs: None
     try:
-        node._handle(_cloud(0), time.monotonic() - 0.5)  # received by the callback 0.5 s ago
+        for k in range(2):  # the second pair encodes both scans: 40 ms of model time over the two
+            node._handle(_cloud(k), time.monotonic() - 0.5)  # received by the callback 0.5 s ago
         status = {kv.key: kv.value for kv in node.diagnostics().values}
     finally:
         node.destroy_node()
     latency, processing = float(status["latency_ms_mean"]), float(status["processing_ms_mean"])
-    assert processing >= 20.0  # the model's 20 ms
+    assert processing >= 20.0  # the model's 2 x 20 ms over two scans
     assert 499.9 <= latency - processing < 530.0, (latency, processing)  # both rounded to 0.01 ms
 
 

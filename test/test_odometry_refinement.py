@@ -14,7 +14,7 @@ from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
 from pointdifformer_ros.evaluation.robustness import Knocks, kept_frames
 from pointdifformer_ros.geometry import invert, make_pose, transform_points
 from pointdifformer_ros.model.runtime import load_registrar
-from pointdifformer_ros.model.worker import ModelOutcome
+from pointdifformer_ros.model.store import ModelOutcome
 from pointdifformer_ros.odometry.choice import best_alignment, mirror_twin
 from pointdifformer_ros.odometry import pipeline as pipeline_module
 from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
@@ -203,7 +203,7 @@ def test_no_fitting_guess_rebuilds_the_map_and_keeps_the_pose_continuous(urban, 
 def _low_overlap(pipeline, scale):
     """Every fit of the next scans scaled by ``scale``: a right alignment overlapping less, as after a long gap."""
     fit = pipeline.refiner.fit
-    pipeline.refiner.fit = lambda scan, relative: scale * fit(scan, relative)
+    pipeline.refiner.fit = lambda scan, relative, stride=1: scale * fit(scan, relative, stride)
 
 
 def test_with_nothing_over_the_gate_the_best_refined_guess_continues_the_pose(urban):
@@ -227,8 +227,11 @@ def test_with_nothing_over_the_gate_the_best_refined_guess_continues_the_pose(ur
 class _FarModel:
     """The model's stand-in: every registration 10 m off, as the model is beyond the motions it knows."""
 
-    def start(self, points, preprocess, seeds, previous, passes):
-        return lambda: ModelOutcome("encoded", make_pose(np.eye(3), [10.0, 0.0, 0.0]), 0.5)
+    def submit(self, points, preprocess, seeds, keep):
+        return 1
+
+    def request(self, previous, handle, passes):
+        return lambda: ModelOutcome(make_pose(np.eye(3), [10.0, 0.0, 0.0]), 0.5)
 
     def close(self):
         pass
@@ -244,7 +247,7 @@ def test_over_a_gap_past_recovery_max_gap_nothing_fitting_carries_the_motion_pri
     for f in urban[:4]:
         pipeline.process(f.stamp, f.points, f.time)
     fits = {"velocity": 0.12, "model": 0.16}
-    pipeline.refiner.coarse = lambda scan, guess, candidate: Alignment(guess, fits[candidate], candidate)
+    pipeline.refiner.coarse = lambda scan, guess, candidate, **_: Alignment(guess, fits[candidate], candidate)
     prediction = pipeline.refiner.predict(urban[last].stamp - urban[3].stamp)
     result = pipeline.process(urban[last].stamp, urban[last].points, urban[last].time)
     assert result.candidate == "fallback" and f"refined {carried} guess" in result.event
@@ -319,7 +322,7 @@ def test_a_tie_keeps_the_motion_prior_but_not_under_the_gate():
 class _TurnedModel:
     """Recovery's model stand-in: each hypothesis returns the scan turned by its yaw."""
 
-    def hypotheses(self, points, preprocess, seed, yaws, previous, passes):
+    def hypotheses(self, handle, previous, yaws, passes):
         return [(y, make_pose(Rotation.from_euler("z", y, degrees=True).as_matrix(), [1.0, 0, 0])) for y in yaws]
 
 
@@ -330,10 +333,10 @@ def test_a_mirror_in_the_recovery_keeps_a_primary_guess_that_fits(primary_fit, e
     (>= min_fit) stands; one that does not gives no pick at all (the map is rebuilt), and the pose goes on
     from that primary guess, not from a hypothesis (a live run: the model's estimate 12 m off)."""
     pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", recovery_yaws_deg=(0.0, 180.0)))
-    pipeline._model, pipeline._previous = _TurnedModel(), ["encoded"]
-    pipeline.refiner.coarse = lambda scan, guess, candidate: Alignment(guess, primary_fit + 0.03, candidate)
+    pipeline._model, pipeline._previous, pipeline._current = _TurnedModel(), 1, 2
+    pipeline.refiner.coarse = lambda scan, guess, candidate, **_: Alignment(guess, primary_fit + 0.03, candidate)
     primary = Alignment(make_pose(np.eye(3), [1.3, 0, 0]), primary_fit, "model")
-    chosen = pipeline._recover(None, None, [primary], primary)
+    chosen = pipeline._recover(None, [primary], primary)
     assert chosen.candidate == expected and pipeline.stats.recoveries == 1 and pipeline.stats.mirrors == 1
     assert chosen.fit == (primary_fit if expected == "model" else 0.0)
     assert np.array_equal(chosen.relative, primary.relative)
@@ -375,7 +378,7 @@ class _CountedModel:
     def __init__(self):
         self.handed, self.closed = 0, False
 
-    def hypotheses(self, points, preprocess, seed, yaws, previous, passes):
+    def hypotheses(self, handle, previous, yaws, passes):
         try:
             for y in yaws:
                 self.handed += 1
@@ -384,35 +387,36 @@ class _CountedModel:
             self.closed = True
 
 
-@pytest.mark.parametrize("limit, refined", [(0.0, 7 + 4), (2.5, 3)])
+@pytest.mark.parametrize("limit, refined", [(0.0, 4 + 7), (6.5, 4 + 3), (3.5, 4)])
 def test_the_recovery_time_limit_stops_the_hypotheses_and_the_model(monkeypatch, limit, refined):
     """Live, a recovery blocks the stream, and a scan over max_time_gap resets the chain: with
     recovery_time_limit no hypothesis is refined once the scan has taken that long (a clock that each
-    coarse step moves by 1 s: three steps within 2.5 s, no shifted starts), and the model stops making
-    more. Without a limit every hypothesis and the four shifted starts are refined."""
+    coarse step moves by 1 s: the four shifted starts first, then three hypotheses within 6.5 s, or none
+    within 3.5 s), and the model stops making more. Without a limit all are refined."""
     clock = [0.0]
     monkeypatch.setattr(pipeline_module.time, "perf_counter", lambda: clock[0])
     pipeline = OdometryPipeline(None, PipelineConfig(initial_guess="velocity", recovery_time_limit=limit))
-    pipeline._model, pipeline._previous = _CountedModel(), ["encoded"]
+    pipeline._model, pipeline._previous, pipeline._current = _CountedModel(), 1, 2
     coarse = []
 
-    def refine(scan, guess, candidate):
+    def refine(scan, guess, candidate, **_):
         clock[0] += 1.0
         coarse.append(candidate)
         return Alignment(guess, 0.1, candidate)
 
     pipeline.refiner.coarse = refine
     primary = Alignment(np.eye(4), 0.1, "velocity")
-    pipeline._recover(None, None, [primary], primary, limit if limit > 0 else float("inf"))  # the scan began at 0
+    pipeline._recover(None, [primary], primary, limit if limit > 0 else float("inf"))  # the scan began at 0
     assert len(coarse) == refined and pipeline.stats.recoveries == 1 and pipeline.stats.recoveries_cut == (limit > 0)
-    assert pipeline._model.handed == (7 if limit == 0 else 4) and pipeline._model.closed
-    assert (coarse.count("recovery:shift") == 4) == (limit == 0)
+    assert pipeline._model.handed == {0.0: 7, 6.5: 4, 3.5: 0}[limit]
+    assert pipeline._model.closed == (limit != 3.5)  # a stream never read has nothing to close
+    assert coarse.count("recovery:shift") == 4
 
 
 class _NoHypotheses:
     """Recovery's model stand-in whose yaw hypotheses find nothing."""
 
-    def hypotheses(self, points, preprocess, seed, yaws, previous, passes):
+    def hypotheses(self, handle, previous, yaws, passes):
         return []
 
 
@@ -428,7 +432,7 @@ def test_recovery_shifts_mend_a_coarse_result_stuck_in_a_wrong_minimum(urban, sh
     truth = invert(urban[4].pose) @ urban[6].pose
     primary = refiner.coarse(scan, make_pose(np.eye(3), [0.0, -3.0, 0.0]) @ truth, "model")
     assert _errors(primary.relative, truth)[0] > 1.0 and primary.fit < refiner.config.min_fit
-    chosen = pipeline._recover(scan, None, [primary], primary)
+    chosen = pipeline._recover(scan, [primary], primary)
     translation, rotation = _errors(chosen.relative, truth)
     if mended:
         assert chosen.candidate == "recovery:shift" and translation < 0.05 and rotation < 0.2 and chosen.fit > 0.5

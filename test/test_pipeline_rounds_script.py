@@ -24,7 +24,8 @@ def scans(tmp_path_factory):
 
 def test_rounds_time_every_scan_after_the_first_two(scans, tmp_path, capsys):
     out = tmp_path / "rounds.json"
-    assert load_script("pipeline_rounds").main([str(scans), "--rounds", "2", "--register-threads", "1", "--out", str(out)]) == 0
+    assert load_script("pipeline_rounds").main([str(scans), "--rounds", "2", "--register-threads", "1", "--out", str(out),
+                                                 "--model-schedule", "every_scan"]) == 0
     result = json.loads(out.read_text())
     assert len(result["pipeline_ms"]) == len(result["kiss_icp_ms"]) == 4  # 2 rounds x (4 scans - 2)
     assert all(ms > 0 for ms in result["pipeline_ms"] + result["kiss_icp_ms"])

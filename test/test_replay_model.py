@@ -49,11 +49,17 @@ def run_replay(args: list[object]) -> int:
 
 
 def test_model_row_files_and_model_info(model_path, kitti_root, tmp_path):
-    out = tmp_path / "out"
-    assert run_replay([kitti_root, "--model", model_path, "--baseline", "icp", "--out", out]) == 0
+    """The model's own row comes with the model on every pair (every_scan); on demand it is left out, as
+    the model sees only the pairs where the velocity step is in doubt."""
+    out, on_demand = tmp_path / "out", tmp_path / "on_demand"
+    assert run_replay([kitti_root, "--model", model_path, "--baseline", "icp", "--out", out,
+                       "--model-schedule", "every_scan"]) == 0
     doc = json.loads((out / "metrics.json").read_text())
     assert list(doc["methods"]) == ["pointdifformer", "pointdifformer-model", "icp"]
     assert (out / "pointdifformer-model_trajectory_kitti.txt").is_file()
+    assert doc["pipeline"]["model_schedule"] == "every_scan"
+    assert run_replay([kitti_root, "--model", model_path, "--out", on_demand]) == 0
+    assert list(json.loads((on_demand / "metrics.json").read_text())["methods"]) == ["pointdifformer"]
     m = doc["methods"]["pointdifformer"]
     assert set(metrics.METRIC_KEYS) <= set(m) and m["frames"] + m["skipped"] == 6
     reg = load_registrar(model_path, load=False)

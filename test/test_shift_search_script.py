@@ -21,6 +21,7 @@ def test_shifted_starts_mend_pairs_started_out_of_reach(tmp_path):
     off_before = sum(r["coarse"][3] for r in rows)
     off_after = sum(r["shifted"]["2"][3] for r in rows)
     assert off_before >= 2 and off_after < off_before  # some starts are out of one gate's reach; shifts mend them
-    assert sum(r["shifted"]["0"][3] for r in rows) == off_before  # a shift of 0 m restarts where it stopped
+    # the best of the coarse result and its shifted starts never fits worse than the coarse result alone
+    assert all(r["shifted"][k][0] >= r["coarse"][0] for r in rows for k in ("0", "2"))
     lines = module.summary(rows, 0.3)
     assert len(lines) == 3 and lines[0].startswith("12 pairs")

@@ -8,8 +8,9 @@ matched to each scan by stamp (KITTI files, which have no stamps, by index; thei
 taken as LiDAR poses, with no camera calibration applied).
 Bags without embedded message definitions are decoded with the ROS 2 Humble typestore.
 A message that cannot be read (an MCAP chunk failing its checksum) or decoded (bad CDR) is
-skipped, counted and named in one warning line (:class:`SkipLog`); only a bag with nothing
-readable fails.
+skipped, counted and named in one warning line (:class:`SkipLog`); a storage file cut short is
+read as far as it is intact, with a warning saying how much of it is left
+(:mod:`~pointdifformer_ros.datasets.storage`); only a bag with nothing readable fails.
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from typing import Any, Iterator, NamedTuple
 
 import numpy as np
 
-from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC, Frame
+from pointdifformer_ros.datasets.base import GROUND_TRUTH_TOPIC, Frame, warn_once
 from pointdifformer_ros.datasets.kitti import slice_range
 from pointdifformer_ros.datasets.poses import read_pose_file
 from pointdifformer_ros.errors import UserError
@@ -55,6 +56,8 @@ def open_reader(path: Path) -> Any:
     """An opened rosbags AnyReader; problems opening become UserError. Caller closes it."""
     from rosbags.highlevel import AnyReader
 
+    from pointdifformer_ros.datasets.storage import damage_notes, salvage
+
     if not path.exists():
         raise UserError(f"{path} does not exist")
     link = None
@@ -65,11 +68,30 @@ def open_reader(path: Path) -> Any:
         (Path(link.name) / "rosbag2").symlink_to(path.resolve(), target_is_directory=True)
     try:
         reader = AnyReader([Path(link.name) / "rosbag2" if link else path], default_typestore=default_typestore())
+        salvage(reader)
         reader.open()
     except Exception as exc:  # rosbags raises several unrelated types for unreadable bags
-        raise UserError(f"cannot open bag {path}: {exc}") from None
+        raise UserError(f"cannot open bag {path}: {_yaml_problem(path) or ' '.join(str(exc).split())}") from None
+    for note in damage_notes(reader):
+        warn_once(f"{path}: {note}")
     reader.pointdifformer_link = link
     return reader
+
+
+def _yaml_problem(path: Path) -> str | None:
+    """Where a rosbag2 folder's metadata.yaml is not YAML, in one line; None when it parses (or is absent)."""
+    import yaml
+
+    metadata = path / "metadata.yaml"
+    if not metadata.is_file():
+        return None
+    try:
+        yaml.safe_load(metadata.read_bytes())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        return f"{metadata} is not valid YAML ({getattr(exc, 'problem', None) or type(exc).__name__}{where})"
+    return None
 
 
 def header_ns(msg: Any) -> int:
@@ -158,8 +180,9 @@ def read_messages(reader: Any, connections: list[Any]) -> Iterator[Message]:
     """Every message of ``connections`` in record order, readable or not (then ``raw`` is None).
 
     An MCAP chunk that cannot be read (checksum mismatch, bad compression) yields its messages
-    with the error, and reading resumes after it. Other storages have no chunk index to resume
-    from: after a read error, the messages not read yet are yielded with the error.
+    with the error, and reading resumes after it. Other storages (and a truncated MCAP file, read
+    without its index) have nothing to resume from: after a read error, the messages not read yet
+    are yielded with the error; so are those the bag's metadata counts but its storage lacks.
     """
     topics = {c.topic: c for c in connections}
     index = dict.fromkeys(topics, 0)
@@ -170,15 +193,16 @@ def read_messages(reader: Any, connections: list[Any]) -> Iterator[Message]:
                 yield Message(index[conn.topic], conn, ns, raw)
                 index[conn.topic] += 1
                 last = ns
-            return
+            error, lost, bad = "", "missing from the storage file (the bag's metadata counts it)", None
         except Exception as exc:  # rosbags raises several unrelated types for damaged data
             error = _reason(exc)
-        bad = min((s for s in _chunk_spans(reader) if s[1] > last and s not in skipped
-                   and any(t in topics and n for t, n in s[2])), default=None)
+            lost = f"unreadable after record time {last} ns: {error}"
+            bad = min((s for s in _chunk_spans(reader) if s[1] > last and s not in skipped
+                       and any(t in topics and n for t, n in s[2])), default=None)
         if bad is None:
             for topic, conn in topics.items():
                 for i in range(index[topic], reader.topics[topic].msgcount):
-                    yield Message(i, conn, last, None, f"unreadable after record time {last} ns: {error}")
+                    yield Message(i, conn, last, None, lost)
             return
         skipped.add(bad)
         for topic, n in bad[2]:
@@ -249,7 +273,7 @@ class BagSequence:
     """Frames from a PointCloud2 topic of a bag, with ground truth when a pose topic or gt_file gives it.
 
     A scan with no ground-truth stamp within ``gt_tolerance_s`` (default 5 ms) raises UserError
-    when it is reached. ``start``/``limit`` count PointCloud2 messages in record order, unreadable
+    when it is reached (it is skipped when ground-truth messages were unreadable: its pose may be one). ``start``/``limit`` count PointCloud2 messages in record order, unreadable
     ones included; ``skipped`` (a :class:`SkipLog`) lists the scans the last full iteration skipped.
     """
 
@@ -275,6 +299,7 @@ class BagSequence:
             self.gt_topic = None if gt_file is not None else _pick_gt_topic(self.path, topics, gt_topic)
             self._gt_ns: np.ndarray | None = None
             self._gt_poses: np.ndarray | None = None
+            self._gt_lost = 0  # unreadable ground-truth messages: a scan may have lost its pose with them
             if self.gt_topic is not None:
                 self._gt_ns, self._gt_poses = self._read_gt_topic(reader, topics[self.gt_topic])
         finally:
@@ -323,6 +348,7 @@ class BagSequence:
                                 f"(stamp {header_ns(msg) / _NS:.9f} s): {exc}") from None
             stamps.append(header_ns(msg))
         skips.warn()
+        self._gt_lost = len(skips)
         if not poses:
             raise UserError(f"ground-truth topic {self.gt_topic} in {self.path} has no readable messages")
         ns = np.asarray(stamps, dtype=np.int64)
@@ -371,7 +397,14 @@ class BagSequence:
                     skips.add(what, str(exc))
                     continue
                 stamp_ns = header_ns(msg)
-                yield Frame(stamp=stamp_ns / _NS, points=scan.xyz, pose=self._gt_for(index, stamp_ns),
+                try:
+                    pose = self._gt_for(index, stamp_ns)
+                except UserError as exc:
+                    if not self._gt_lost:
+                        raise
+                    skips.add(what, f"its ground truth is among the unreadable messages ({exc})")
+                    continue
+                yield Frame(stamp=stamp_ns / _NS, points=scan.xyz, pose=pose,
                             intensity=scan.intensity, ring=scan.ring, time=scan.time)
                 yielded += 1
         finally:

@@ -1,6 +1,7 @@
 """The one interface every dataset reader implements: an iterable of :class:`Frame`."""
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import Iterator, Protocol
 
@@ -11,6 +12,15 @@ POINTS_TOPIC = "/points"
 GROUND_TRUTH_TOPIC = "/ground_truth/odometry"
 LIDAR_FRAME = "lidar"
 WORLD_FRAME = "map"  # ground truth is a map-fixed pose of the LiDAR (REP-105)
+
+_WARNED: set[str] = set()
+
+
+def warn_once(line: str) -> None:
+    """Print ``warning: line`` on stderr once per process (a command opens its input more than once)."""
+    if line not in _WARNED:
+        _WARNED.add(line)
+        print(f"warning: {line}", file=sys.stderr)
 
 
 @dataclass

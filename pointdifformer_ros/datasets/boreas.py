@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pointdifformer_ros.datasets.base import Frame
-from pointdifformer_ros.datasets.kitti import read_bin, slice_range
+from pointdifformer_ros.datasets.kitti import check_scan_sizes, read_bin, slice_range
 from pointdifformer_ros.errors import UserError
 
 _COLUMNS = ("GPSTime", "easting", "northing", "altitude", "vel_east", "vel_north", "vel_up",
@@ -145,10 +145,7 @@ class BoreasSequence:
         order = np.argsort(stamps_us)
         bins = [bins[i] for i in order]
         stamps_us = stamps_us[order]
-        for path in bins:
-            if path.stat().st_size % (4 * _POINT_COLUMNS):
-                raise UserError(f"{path} is truncated: {path.stat().st_size} bytes is not a multiple of "
-                                f"{4 * _POINT_COLUMNS} (float32 x, y, z, intensity, ring, time)")
+        check_scan_sizes(bins, _POINT_COLUMNS, "float32 x, y, z, intensity, ring, time")
 
         calib = self.seqdir / "calib" / "T_applanix_lidar.txt"
         self.T_applanix_lidar = read_extrinsic(calib) if calib.exists() else None

@@ -53,7 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    check_output_dir(args.out, args.overwrite)
+    check_output_dir(args.out, args.overwrite, (args.input, getattr(args, "gt_file", None)))
     kind = detect_kind(args.input)
     if kind not in _KINDS[args.kind]:
         raise UserError(f"{args.input} is a {kind.split('-')[0]} input, not {args.kind}")

@@ -7,19 +7,19 @@ which makes the yielded poses exactly rigid and lets them survive a quaternion r
 """
 from __future__ import annotations
 
+import errno
 import os
+import stat
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
-from pointdifformer_ros.datasets.base import Frame
+from pointdifformer_ros.datasets.base import Frame, warn_once
 from pointdifformer_ros.atomic import atomic_write_text, check_output_dir, staged_directory
 from pointdifformer_ros.datasets.poses import kitti_poses_text, read_kitti_poses
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.geometry import nearest_rotation
-
-_POINT_BYTES = 16  # float32 x, y, z, reflectance
 
 
 def read_calib_tr(calib_path: str | os.PathLike) -> np.ndarray:
@@ -80,8 +80,10 @@ def _read_times(path: Path) -> np.ndarray:
 class KittiSequence:
     """Frames of one KITTI odometry sequence, with LiDAR ground-truth poses when poses/XX.txt exists.
 
-    calib.txt is needed only to convert the poses; it is validated whenever it exists.
-    Every .bin's size is checked on open, so a truncated file fails before any frame is used.
+    Scans pair with times.txt and the poses by frame number (the file name): a frame without a scan
+    is skipped with a warning, a scan past the end of either file is an error. calib.txt is needed
+    only to convert the poses; it is validated whenever it exists. Every .bin's size is checked on
+    open, so a truncated file or a broken link fails before any frame is used.
     """
 
     def __init__(self, root: str | os.PathLike, sequence: str = "00", start: int = 0, limit: int | None = None):
@@ -92,19 +94,13 @@ class KittiSequence:
         velodyne = seqdir / "velodyne"
         if not velodyne.is_dir():
             raise UserError(f"{velodyne} is not a directory (expected KITTI ROOT/sequences/{self.sequence}/velodyne)")
-        bins = sorted(velodyne.glob("*.bin"))
-        if not bins:
-            raise UserError(f"{velodyne} has no .bin scans")
-        for path in bins:
-            if path.stat().st_size % _POINT_BYTES:
-                raise UserError(f"{path} is truncated: {path.stat().st_size} bytes is not a multiple of "
-                                f"{_POINT_BYTES} (float32 x, y, z, reflectance)")
+        bins, numbers = _numbered_scans(velodyne)
+        check_scan_sizes(bins, 4, "float32 x, y, z, reflectance")
         times_path = seqdir / "times.txt"
         if not times_path.is_file():
             raise UserError(f"{times_path} is missing")
         stamps = _read_times(times_path)
-        if len(stamps) != len(bins):
-            raise UserError(f"{times_path} has {len(stamps)} timestamps for {len(bins)} scans in {velodyne}")
+        _check_covers(times_path, len(stamps), "timestamps", bins, numbers)
 
         calib_path = seqdir / "calib.txt"
         poses_path = self.root / "poses" / f"{self.sequence}.txt"
@@ -114,14 +110,15 @@ class KittiSequence:
             if self.tr is None:
                 raise UserError(f"{calib_path} is missing (needed to convert {poses_path} to LiDAR poses)")
             poses = read_lidar_poses(poses_path, self.tr)
-            if len(poses) != len(bins):
-                raise UserError(f"{poses_path} has {len(poses)} poses for {len(bins)} scans in {velodyne}")
+            _check_covers(poses_path, len(poses), "poses", bins, numbers)
+        _warn_gaps(velodyne, numbers)
 
         self.first, self.count = slice_range(len(bins), start, limit, str(velodyne))
         sel = slice(self.first, self.first + self.count)
         self.bins = bins[sel]
-        self.stamps = stamps[sel]
-        self.poses = None if poses is None else poses[sel]
+        self.numbers = numbers[sel]
+        self.stamps = stamps[self.numbers]
+        self.poses = None if poses is None else poses[self.numbers]
 
     @property
     def has_ground_truth(self) -> bool:
@@ -138,12 +135,74 @@ class KittiSequence:
                         intensity=np.ascontiguousarray(data[:, 3]))
 
 
+def _numbered_scans(velodyne: Path) -> tuple[list[Path], np.ndarray]:
+    """The .bin scans of a velodyne/ folder in frame order and their frame numbers (the file names).
+
+    A name that is not a number, or two files of one frame, is a UserError.
+    """
+    bins = list(velodyne.glob("*.bin"))
+    if not bins:
+        raise UserError(f"{velodyne} has no .bin scans")
+    bad = next((p for p in bins if not (p.stem.isascii() and p.stem.isdigit())), None)
+    if bad is not None:
+        raise UserError(f"{bad}: KITTI scan names must be frame numbers (e.g. 000000.bin)")
+    numbers = np.array([int(p.stem) for p in bins], dtype=np.int64)
+    order = np.argsort(numbers, kind="stable")
+    bins, numbers = [bins[i] for i in order], numbers[order]
+    twice = np.flatnonzero(np.diff(numbers) == 0)
+    if twice.size:
+        k = int(twice[0])
+        raise UserError(f"{bins[k]} and {bins[k + 1].name} are both frame {numbers[k]}")
+    return bins, numbers
+
+
+def _warn_gaps(velodyne: Path, numbers: np.ndarray) -> None:
+    """Name the frames between the first and the last scan that have none (they are skipped)."""
+    missing = np.setdiff1d(np.arange(numbers[0], numbers[-1] + 1), numbers)
+    if missing.size:
+        shown = ", ".join(f"{n:06d}.bin" for n in missing[:5]) + (" ..." if missing.size > 5 else "")
+        warn_once(f"{velodyne}: {missing.size} frame(s) have no scan ({shown}); they are skipped, and every "
+                  f"other scan keeps the timestamp and pose of its own frame number")
+
+
+def _check_covers(path: Path, count: int, what: str, bins: list[Path], numbers: np.ndarray) -> None:
+    """UserError unless ``path`` (``count`` lines of ``what``, one per frame) reaches the last scan's frame."""
+    if numbers[-1] >= count:
+        k = int(np.searchsorted(numbers, count))
+        raise UserError(f"{path} has {count} {what} for {len(bins)} scans in {bins[0].parent}: scan {bins[k].name} "
+                        f"(frame {numbers[k]}) is past its end")
+
+
+def scan_size(path: Path) -> int:
+    """Bytes of a scan file; UserError for a dangling or looping link, or anything but a regular file."""
+    try:
+        info = path.stat()
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise UserError(f"{path} is a symbolic link loop") from None
+        if path.is_symlink() and exc.errno == errno.ENOENT:
+            raise UserError(f"{path} is a dangling symbolic link (to {os.readlink(path)})") from None
+        raise UserError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise UserError(f"{path} is not a regular file")
+    return info.st_size
+
+
+def check_scan_sizes(paths: Iterable[Path], columns: int, layout: str) -> None:
+    """Every scan file readable and a whole number of ``columns`` float32 points, before any is used."""
+    for path in paths:
+        size = scan_size(path)
+        if size % (4 * columns):
+            raise UserError(f"{path} is truncated: {size} bytes is not a multiple of {4 * columns} ({layout})")
+
+
 def read_bin(path: Path, columns: int) -> np.ndarray:
     """A float32 point file as (N, columns); a size that does not divide is reported as truncated."""
+    scan_size(path)
     try:
         raw = np.fromfile(path, dtype="<f4")
     except OSError as exc:
-        raise UserError(f"cannot read {path}: {exc.__class__.__name__}") from None
+        raise UserError(f"cannot read {path}: {exc.strerror or exc.__class__.__name__}") from None
     if raw.size % columns:
         raise UserError(f"{path} is truncated: {raw.size * 4} bytes is not a multiple of {columns * 4}")
     return raw.reshape(-1, columns)

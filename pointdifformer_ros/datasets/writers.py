@@ -1,8 +1,8 @@
 """Write frames as a ROS 2 bag (mcap or sqlite3) with PointCloud2 scans and Odometry ground truth.
 
 Message definitions are embedded (rosbag2 format version 9), so the bag reads back without a
-typestore. The bag is written under a temporary folder next to the output and renamed into
-place only when complete (:func:`~pointdifformer_ros.atomic.staged_directory`).
+typestore; MCAP chunks carry their CRC-32, so later damage inside one is found on reading. The bag
+is written under a temporary folder next to the output and renamed into place only when complete (:func:`~pointdifformer_ros.atomic.staged_directory`).
 """
 from __future__ import annotations
 
@@ -103,8 +103,10 @@ def write_bag(path: str | os.PathLike, frames: Iterable[Frame], *, storage: str 
     child_frame_id ``lidar_frame``), both stamped and recorded at the frame's stamp.
     ``total`` sizes the progress bar (stderr).
     """
-    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2 import StoragePlugin
     from tqdm import tqdm
+
+    from pointdifformer_ros.datasets.storage import ChecksummedWriter
 
     if storage not in STORAGES:
         raise UserError(f"storage must be one of {', '.join(STORAGES)}, got {storage!r}")
@@ -113,7 +115,7 @@ def write_bag(path: str | os.PathLike, frames: Iterable[Frame], *, storage: str 
     count = 0
     # the storage file inside is named after the folder, so the staged folder has the final name
     with staged_directory(path, overwrite, create=False) as staged:
-        with Writer(staged, version=9, storage_plugin=plugin) as writer, \
+        with ChecksummedWriter(staged, version=9, storage_plugin=plugin) as writer, \
                 tqdm(total=total, unit="scan", desc=f"writing {Path(path).name}", disable=not progress,
                      file=sys.stderr) as bar:
             points_conn = writer.add_connection(points_topic, "sensor_msgs/msg/PointCloud2", typestore=messages.store)

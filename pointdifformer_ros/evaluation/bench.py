@@ -26,7 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from pointdifformer_ros.datasets.kitti import check_scan_sizes, read_bin
 from pointdifformer_ros.errors import UserError
+from pointdifformer_ros.odometry.config import MODEL_SCHEDULES, PipelineConfig
 
 
 def synthetic_raw_scan(index: int, seed: int = 0) -> np.ndarray:
@@ -45,13 +47,22 @@ def synthetic_raw_scan(index: int, seed: int = 0) -> np.ndarray:
     return pts[r.reshape(-1) < 79.0].astype(np.float32)
 
 
+def _scan_files(scans: str, count: int) -> list[Path]:
+    """The first ``count`` KITTI .bin files of the --scans folder, each checked (readable, whole points)."""
+    folder = Path(scans)
+    if not folder.is_dir():
+        raise UserError(f"--scans {scans}: {'not a folder' if folder.exists() else 'no such folder'}")
+    files = sorted(folder.glob("*.bin"))[:count]
+    if not files:
+        raise UserError(f"--scans {scans}: no KITTI .bin files there")
+    check_scan_sizes(files, 4, "float32 x, y, z, reflectance")
+    return files
+
+
 def _load_scans(scans: str | None, count: int) -> tuple[list[np.ndarray], str]:
     if scans is None:
         return [synthetic_raw_scan(i) for i in range(count)], "synthetic street scans"
-    files = sorted(Path(scans).glob("*.bin"))
-    if not files:
-        raise UserError(f"--scans {scans}: no KITTI .bin files there")
-    out = [np.fromfile(f, dtype=np.float32).reshape(-1, 4)[:, :3] for f in files[:count]]
+    out = [read_bin(f, 4)[:, :3] for f in _scan_files(scans, count)]
     return out, f"{len(out)} scans from {scans}"
 
 
@@ -116,7 +127,7 @@ def measure(job: dict[str, Any]) -> dict[str, Any]:
         result["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
     result["split_ms"] = eager_split(registrar.metadata["config"], n, device, job["repeats"], result["precision"])
     if job.get("pipeline"):
-        result.update(measure_pipeline(registrar, raws, job["warmup"]))
+        result.update(measure_pipeline(registrar, raws, job["warmup"], job.get("model_schedule", "on_demand")))
     if job.get("hks"):
         from pointdifformer_ros.model.config import HKSConfig
         from pointdifformer_ros.model.hks import compare_methods
@@ -191,34 +202,76 @@ def _random_artifact(config: dict[str, Any] | None, n: int, out_dir: Path, devic
                         precisions=needed)
 
 
-def measure_pipeline(registrar: Any, raws: list[np.ndarray], warmup: int) -> dict[str, Any]:
-    """The whole default odometry pipeline (model + map refinement) and KISS-ICP's own loop on the
-    same scans (10 Hz stamps), scan by scan in turn so that both see the machine in the same state:
-    per-scan wall time and the pipeline's stages."""
+# the knocked pass of --pipeline: every KNOCK_EVERY-th scan seen from a frame turned and shifted (alternating
+# signs), like replay's --knocks 22.5,2.5: the knocked scan and the one after it are abrupt pairs
+KNOCK_EVERY = 4
+KNOCK_YAW_DEG, KNOCK_SHIFT_M = 20.0, 2.0
+
+
+def _knock(raw: np.ndarray, index: int) -> np.ndarray:
+    """``raw`` seen from a frame turned by +-KNOCK_YAW_DEG and shifted by +-KNOCK_SHIFT_M in x and y."""
+    from scipy.spatial.transform import Rotation
+
+    from pointdifformer_ros.geometry import invert, make_pose, transform_points
+
+    sign = 1.0 if (index // KNOCK_EVERY) % 2 else -1.0
+    knock = make_pose(Rotation.from_euler("z", sign * KNOCK_YAW_DEG, degrees=True).as_matrix(),
+                      [sign * KNOCK_SHIFT_M, -sign * KNOCK_SHIFT_M, 0.0])
+    return transform_points(invert(knock), raw).astype(np.float32)
+
+
+def _pipeline_pass(registrar: Any, raws: list[np.ndarray], warmup: int, schedule: str,
+                   knocked: bool) -> dict[str, Any]:
+    """One pass of the default pipeline and of KISS-ICP's own loop over ``raws`` (10 Hz stamps), scan by
+    scan in turn so that both see the machine in the same state; with ``knocked``, every KNOCK_EVERY-th
+    scan knocked. Per timed scan: both wall times, the pipeline's stages, and whether the pair was abrupt."""
     from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
     from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
 
     pipeline = OdometryPipeline(registrar, PipelineConfig(max_time_gap=0.0, reset_on_backwards=False,
-                                                          preprocess=registrar.preprocess))
+                                                          preprocess=registrar.preprocess, model_schedule=schedule))
     kiss = ScanToMapOdometry("kiss-icp")
-    totals, stages, kiss_ms = [], [], []
+    rows = []
     try:
         for i, raw in enumerate(raws):
+            hit = knocked and i > warmup and i % KNOCK_EVERY == 0
+            scan = _knock(raw, i) if hit else raw
             t0 = time.perf_counter()
-            step = pipeline.process(0.1 * i, raw)
+            step = pipeline.process(0.1 * i, scan)
             t1 = time.perf_counter()
-            kiss.step(raw)
+            kiss.step(scan)
             if i > warmup:
-                totals.append((t1 - t0) * 1e3)
-                kiss_ms.append((time.perf_counter() - t1) * 1e3)
-                stages.append(step.timings_ms)
+                abrupt = knocked and i % KNOCK_EVERY in (0, 1)  # the knocked scan and the one after it
+                rows.append(((t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3, step.timings_ms, abrupt))
     finally:
         pipeline.close()
-    keys = sorted({k for row in stages for k in row})
-    return {"pipeline_ms_per_scan": statistics.median(totals),
-            "pipeline_stages_ms": {k: statistics.median(row.get(k, 0.0) for row in stages) for k in keys},
-            "pipeline_candidates": dict(pipeline.stats.candidates),
-            "kiss_icp_ms_per_scan": statistics.median(kiss_ms)}
+    return {"rows": rows, "stats": pipeline.stats}
+
+
+def measure_pipeline(registrar: Any, raws: list[np.ndarray], warmup: int, schedule: str = "on_demand") -> dict[str, Any]:
+    """The default odometry pipeline (model + map refinement, ``schedule``) beside KISS-ICP's own loop on the
+    same scans: the steady state (per-scan medians and p95, the pipeline's stages), then the same scans with
+    every KNOCK_EVERY-th knocked (median and largest cost of an abrupt pair, and of the recoveries)."""
+    steady = _pipeline_pass(registrar, raws, warmup, schedule, knocked=False)
+    rows = steady["rows"]
+    pipe, kiss = [r[0] for r in rows], [r[1] for r in rows]
+    keys = sorted({k for r in rows for k in r[2]})
+    knocked = _pipeline_pass(registrar, raws, warmup, schedule, knocked=True)
+    abrupt = [r for r in knocked["rows"] if r[3]]
+    stats = knocked["stats"]
+    return {"pipeline_schedule": schedule,
+            "pipeline_ms_per_scan": statistics.median(pipe), "pipeline_p95_ms": float(np.percentile(pipe, 95)),
+            "pipeline_stages_ms": {k: statistics.median(r[2].get(k, 0.0) for r in rows) for k in keys},
+            "pipeline_candidates": dict(steady["stats"].candidates), "pipeline_model_pairs": steady["stats"].model_pairs,
+            "kiss_icp_ms_per_scan": statistics.median(kiss), "kiss_icp_p95_ms": float(np.percentile(kiss, 95)),
+            "knocked": {"pairs": len(abrupt),
+                        "pipeline_ms_median": statistics.median(r[0] for r in abrupt) if abrupt else None,
+                        "pipeline_ms_max": max((r[0] for r in abrupt), default=None),
+                        "kiss_icp_ms_median": statistics.median(r[1] for r in abrupt) if abrupt else None,
+                        "kiss_icp_ms_max": max((r[1] for r in abrupt), default=None),
+                        "model_pairs": stats.model_pairs, "recoveries": stats.recoveries,
+                        "recovery_ms_mean": stats.recovery_ms / stats.recoveries if stats.recoveries else None,
+                        "candidates": dict(stats.candidates)}}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -239,6 +292,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pipeline", action="store_true",
                         help="also time the whole default pipeline (model + map refinement) by stage, beside "
                              "KISS-ICP on the same scans (use --scans with real scans: the synthetic ones are a corridor)")
+    parser.add_argument("--model-schedule", choices=MODEL_SCHEDULES, default=PipelineConfig.model_schedule,
+                        help="--pipeline: when the pipeline runs the model (default %(default)s)")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
 
 
@@ -255,6 +310,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--num-points: each N must be >= 32")
     if args.repeats < 1 or args.warmup < 0 or args.threads < 1:
         raise UserError("--repeats and --threads must be >= 1, --warmup >= 0")
+    if args.scans is not None:  # before any export: a bad folder fails at once, not in a worker
+        _scan_files(args.scans, args.warmup + args.repeats + 1)
     model_meta = None
     if args.model is not None:
         from pointdifformer_ros.model.artifact import read_metadata
@@ -272,7 +329,8 @@ def run(args: argparse.Namespace) -> int:
             for device in devices:
                 job = {"model": str(path), "device": device, "num_points": n, "threads": args.threads,
                        "repeats": args.repeats, "warmup": args.warmup, "weights": weights, "scans": args.scans,
-                       "hks": args.hks, "precision": args.precision, "pipeline": args.pipeline}
+                       "hks": args.hks, "precision": args.precision, "pipeline": args.pipeline,
+                       "model_schedule": args.model_schedule}
                 res = _spawn(job)
                 results.setdefault(device, {})[str(n)] = res
                 if not args.json:
@@ -286,7 +344,7 @@ def _spawn(job: dict[str, Any]) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "pointdifformer_ros.cli", "bench", "--worker", json.dumps(job)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
-        tail = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        tail = (proc.stderr.strip().splitlines() or ["(no output)"])[-1].removeprefix("pointdifformer bench: error: ")
         raise UserError(f"bench worker for {job['device']} N={job['num_points']} failed: {tail}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -308,8 +366,15 @@ def _print_row(device: str, n: int, r: dict[str, Any]) -> None:
     if "pipeline_ms_per_scan" in r:
         stages = "  ".join(f"{k} {v:.1f}" for k, v in r["pipeline_stages_ms"].items())
         ratio = r["pipeline_ms_per_scan"] / r["kiss_icp_ms_per_scan"]
-        print(f"  pipeline (model + map refinement): {r['pipeline_ms_per_scan']:.1f} ms/scan = {ratio:.2f} x KISS-ICP's "
-              f"{r['kiss_icp_ms_per_scan']:.1f} ms; stages (ms): {stages}")
+        print(f"  pipeline ({r['pipeline_schedule']}): {r['pipeline_ms_per_scan']:.1f} ms/scan (p95 "
+              f"{r['pipeline_p95_ms']:.1f}) = {ratio:.2f} x KISS-ICP's {r['kiss_icp_ms_per_scan']:.1f} ms (p95 "
+              f"{r['kiss_icp_p95_ms']:.1f}); stages (ms): {stages}")
+        k = r["knocked"]
+        if k["pairs"]:
+            recovery = f", {k['recoveries']} recoveries" + (f" of {k['recovery_ms_mean']:.0f} ms" if k["recoveries"] else "")
+            print(f"  knocked ({KNOCK_YAW_DEG:g} deg, {KNOCK_SHIFT_M:g} m every {KNOCK_EVERY} scans; {k['pairs']} abrupt "
+                  f"pairs): pipeline {k['pipeline_ms_median']:.1f} ms median, {k['pipeline_ms_max']:.1f} max; KISS-ICP "
+                  f"{k['kiss_icp_ms_median']:.1f} median, {k['kiss_icp_ms_max']:.1f} max{recovery}")
     for route, row in r.get("hks_methods", {}).items():
         err = f", max rel err vs full dense {row['max_rel_err']:.1e}" if "max_rel_err" in row else ""
         print(f"  hks {route}: {row['ms']:.1f} ms{err}")

@@ -52,7 +52,8 @@ METRIC_KEYS = (
     "rr_1deg_0p3m", "kitti_t_rel_pct", "kitti_r_rel_deg_per_100m", "ate_rmse_m",
     "ms_per_scan_mean", "ms_per_scan_p95", "hz", "peak_mem_mb",
 )
-TIMING_KEYS = ("ms_per_scan_mean", "ms_per_scan_p95", "hz", "peak_mem_mb", "gpu_peak_mem_mb", "recovery_ms_mean")
+TIMING_KEYS = ("ms_per_scan_mean", "ms_per_scan_p95", "hz", "peak_mem_mb", "gpu_peak_mem_mb", "recovery_ms_mean",
+               "stages_ms_mean", "ms_by_guess")
 
 
 def relative_motions(poses: np.ndarray) -> np.ndarray:

@@ -1,5 +1,5 @@
-"""Replay's --out folder: trajectory files (TUM and KITTI), metrics.json or robustness.json, plots;
-written into a staging folder and moved into place whole."""
+"""Replay's --out folder: trajectory files (TUM and KITTI), the pipeline's pose graph (g2o), metrics.json or
+robustness.json, plots; written into a staging folder and moved into place whole."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,6 +8,7 @@ from typing import Callable
 import numpy as np
 
 from pointdifformer_ros.atomic import atomic_write_json, staged_directory
+from pointdifformer_ros.evaluation.posegraph import write_g2o
 from pointdifformer_ros.evaluation.runner import MODEL_METHOD, MethodRun, pair_errors_of
 
 
@@ -29,6 +30,12 @@ def trajectory_filenames(method: str) -> tuple[str, str]:
     return f"{prefix}trajectory_tum.txt", f"{prefix}trajectory_kitti.txt"
 
 
+def pose_graph_filename(method: str) -> str:
+    """g2o file name of a pipeline method's pose graph in --out."""
+    prefix = "" if method == MODEL_METHOD else f"{method}_"
+    return f"{prefix}pose_graph.g2o"
+
+
 def write_outputs(out: Path, doc: dict[str, object], runs: dict[str, MethodRun], gt: list[np.ndarray],
                    input_info: dict[str, object]) -> None:
     from pointdifformer_ros.evaluation import plots
@@ -41,6 +48,9 @@ def write_outputs(out: Path, doc: dict[str, object], runs: dict[str, MethodRun],
             tum, kitti = trajectory_filenames(name)
             write_tum(tmp / tum, np.asarray(r.stamps), np.stack(r.poses))
             write_kitti_poses(tmp / kitti, np.stack(r.poses))
+            if r.covariances:  # vertex ids: the input's frame numbers
+                write_g2o(tmp / pose_graph_filename(name), np.asarray(r.indices) + first, np.stack(r.poses),
+                          r.covariances)
         # ground truth of every frame a method kept (all frames unless one was skipped everywhere)
         kept = sorted(set().union(*(r.indices for r in runs.values())))
         stamp_of = {i: s for r in runs.values() for i, s in zip(r.indices, r.stamps)}

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
@@ -27,13 +28,15 @@ from pointdifformer_ros.datasets import add_source_arguments, source_options
 from pointdifformer_ros.datasets.base import SequenceReader
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.evaluation.outputs import trajectory_filenames, write_outputs, write_robustness
-from pointdifformer_ros.evaluation.report import format_pipeline_stats, format_robustness_table, format_table, title_of
+from pointdifformer_ros.evaluation.report import (format_pipeline_stats, format_robustness_table, format_skips,
+                                                  format_table, title_of)
 from pointdifformer_ros.evaluation.robustness import PAPER_CROP_BOX, PAPER_NOISE_SIGMAS, Knocks, Perturbation
 from pointdifformer_ros.evaluation.runner import (MODEL_METHOD, MODEL_ONLY_METHOD, MethodRun, OdometryMethod,
                                                   PipelineMethod, ScanToMapMethod, add_pipeline_stats,
                                                   evaluate_run, replay_pipeline_config, run_all, run_method)
 from pointdifformer_ros.odometry.config import (INITIAL_GUESSES, LIVE_RECOVERY_TIME_LIMIT, MAX_GAP, MAX_PASSES,
-                                                MAX_RECOVERY_SHIFT_M, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig)
+                                                MAX_RECOVERY_SHIFT_M, MAX_SAMPLINGS, MODEL_SCHEDULES, REFINEMENTS,
+                                                PipelineConfig)
 from pointdifformer_ros.odometry.refinement import MAX_THREADS, RefinementConfig
 from pointdifformer_ros.optional import require
 from pointdifformer_ros.preprocess import PreprocessConfig
@@ -134,11 +137,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     met.add_argument("--baseline", action="append", choices=BASELINE_CHOICES, default=None,
                      help="also run this baseline on the same scans (repeatable)")
     met.add_argument("--refinement", choices=REFINEMENTS, default=PipelineConfig.refinement,
-                     help="map: the model's estimate refined against a local map (default; adds the "
-                          f"{MODEL_ONLY_METHOD} row, the model's own estimate); none: the model alone")
+                     help="map: the model's estimate refined against a local map (default; with --model-schedule "
+                          f"every_scan adds the {MODEL_ONLY_METHOD} row, the model's own estimate); none: the model alone")
     met.add_argument("--initial-guess", choices=INITIAL_GUESSES, default=PipelineConfig.initial_guess,
                      help="initial guesses of the refinement: auto (model and constant velocity, best fit "
                           "wins; default), model or velocity (no model pass)")
+    met.add_argument("--model-schedule", choices=MODEL_SCHEDULES, default=PipelineConfig.model_schedule,
+                     help="on_demand (default): the model registers a pair only where KISS-ICP's velocity step "
+                          f"fails its checks; every_scan: every pair (adds the {MODEL_ONLY_METHOD} row)")
     per = parser.add_argument_group("robustness (the paper's perturbations, applied to every method)")
     per.add_argument("--noise-sigma", type=_non_negative, default=0.0, metavar="S",
                      help="Gaussian noise N(0, S) in metres on every coordinate")
@@ -159,7 +165,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           f"{', '.join(str(s) for s in PAPER_NOISE_SIGMAS)} m, then with --drop-frames "
                           f"{ROBUSTNESS_DROP_FRAMES} and with --knocks {ROBUSTNESS_KNOCKS} (writes robustness.json)")
     out = parser.add_argument_group("output")
-    out.add_argument("--out", help="output directory (trajectories, metrics.json, plots)")
+    out.add_argument("--out", help="output directory (trajectories, pose graph, metrics.json, plots)")
     out.add_argument("--overwrite", action="store_true", help="replace an existing --out directory")
     out.add_argument("--seed", type=int, default=0, help="seed for point sampling and perturbations")
     out.add_argument("--samplings", type=int, default=PipelineConfig.samplings,
@@ -170,6 +176,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--velocity-step-gap", type=_gap, default=PipelineConfig.velocity_step_gap, metavar="S",
                      help="refinement: over a longer gap the velocity guess goes coarse to fine like the others, "
                           "not straight into KISS-ICP's step (default %(default)s s; 0: never)")
+    out.add_argument("--velocity-step-fit", type=_fraction, default=PipelineConfig.velocity_step_fit,
+                     help="refinement: a prediction that fits the last scan below this goes coarse to fine like the "
+                          "others, not into KISS-ICP's step (default %(default)s; 0: never)")
     out.add_argument("--recovery-fit", type=_fraction, default=PipelineConfig.recovery_fit,
                      help="refinement: the yaw-hypothesis recovery runs when the best initial guess fits below "
                           "this and the velocity and model guesses, refined, disagree (default %(default)s; 0: never)")
@@ -259,8 +268,8 @@ def _load_model(args: argparse.Namespace
 
 
 def _check_out(args: argparse.Namespace) -> Path | None:
-    """The --out folder, checked before any work: writable, and replaceable when it exists."""
-    return None if args.out is None else check_output_dir(args.out, args.overwrite)
+    """The --out folder, checked before any work: writable, replaceable when it exists, apart from the inputs."""
+    return None if args.out is None else check_output_dir(args.out, args.overwrite, (args.input, args.gt_file))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -274,10 +283,11 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.model_passes <= MAX_PASSES:
         raise UserError(f"--model-passes must be in [1, {MAX_PASSES}], got {args.model_passes}")
     settings = dict(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess,
+                    model_schedule=args.model_schedule,
                     model_passes=args.model_passes, recovery_fit=args.recovery_fit,
                     recovery_yaws_deg=tuple(args.recovery_yaws), recovery_shift_m=args.recovery_shift,
                     recovery_max_gap=args.recovery_max_gap, recovery_time_limit=args.recovery_time_limit,
-                    velocity_step_gap=args.velocity_step_gap)
+                    velocity_step_gap=args.velocity_step_gap, velocity_step_fit=args.velocity_step_fit)
     config = replay_pipeline_config(None, args.seed, refine=RefinementConfig(num_threads=args.refinement_threads),
                                     **settings)
     recorded = {**settings, "recovery_yaws_deg": list(args.recovery_yaws)}  # JSON: the settings as metrics.json keeps them
@@ -310,6 +320,8 @@ def run(args: argparse.Namespace) -> int:
         return _run_robustness(names, make, reader, base, header, out, args)
 
     runs, gt, stats = run_all(names, make, reader, base, args.seed, args.start, not args.no_progress)
+    for line in format_skips(runs, len(gt)):
+        print(line, file=sys.stderr)
     results = {name: evaluate_run(r, gt) for name, r in runs.items()}
     if stats:
         add_pipeline_stats(results[MODEL_METHOD], stats)
@@ -319,7 +331,7 @@ def run(args: argparse.Namespace) -> int:
         print(format_pipeline_stats(stats))
     if out is not None:
         write_outputs(out, doc, runs, gt, input_info)
-        print(f"wrote {out}/ (metrics.json, trajectories, plots)")
+        print(f"wrote {out}/ (metrics.json, trajectories, pose graph, plots)")
     return 0
 
 
@@ -332,6 +344,8 @@ def _run_robustness(names: list[str], make: Callable[[str], OdometryMethod], rea
     sweeps.append(({"knocks": ROBUSTNESS_KNOCKS}, dataclasses.replace(base, knocks=_knocks(ROBUSTNESS_KNOCKS))))
     for label, perturbation in sweeps:
         runs, gt, _ = run_all(names, make, reader, perturbation, args.seed, args.start, not args.no_progress)
+        for line in format_skips(runs, len(gt)):
+            print(f"{line} ({', '.join(f'{k} {v}' for k, v in label.items())})", file=sys.stderr)
         levels.append({**label, "methods": {n: evaluate_run(r, gt) for n, r in runs.items()}})
     print(format_robustness_table(levels))
     if out is not None:

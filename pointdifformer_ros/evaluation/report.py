@@ -1,10 +1,11 @@
-"""Replay's plain-text reports: the results table, the robustness table, the pipeline's statistics."""
+"""Replay's plain-text reports: the results table, the robustness table, the pipeline's statistics,
+the skipped scans."""
 from __future__ import annotations
 
 import textwrap
 
 from pointdifformer_ros.evaluation.robustness import Perturbation
-from pointdifformer_ros.evaluation.runner import MODEL_METHOD
+from pointdifformer_ros.evaluation.runner import MODEL_METHOD, MODEL_ONLY_METHOD, MethodRun
 
 
 def _fmt(value: object, digits: int = 2, scale: float = 1.0) -> str:
@@ -73,6 +74,20 @@ def format_pipeline_stats(stats: dict[str, object]) -> str:
             f"recoveries {rec} ({rec_ms:.0f} ms each, mirrors refused {stats.get('mirrors', 0)}, cut by the time "
             f"limit {stats.get('recoveries_cut', 0)}); "
             f"degenerate scans {stats['degenerate']}{_consistency(stats.get('covariance'))}")
+
+
+def format_skips(runs: dict[str, MethodRun], total: int, shown: int = 3) -> list[str]:
+    """One warning line per method that skipped scans: how many of ``total``, and the first reasons
+    (the model's own row skips what the pipeline skipped, so it has none of its own)."""
+    lines = []
+    for name, run in runs.items():
+        if name == MODEL_ONLY_METHOD or not run.skipped:
+            continue
+        reasons = "; ".join(f"frame {i}: {why}" for i, why in run.skipped[:shown])
+        more = len(run.skipped) - shown
+        lines.append(f"warning: {name} skipped {len(run.skipped)} of {total} scans: {reasons}"
+                     + (f"; and {more} more" if more > 0 else ""))
+    return lines
 
 
 def _consistency(c: object) -> str:

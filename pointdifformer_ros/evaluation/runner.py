@@ -52,15 +52,21 @@ class PipelineMethod:
         self.model_relatives: list[np.ndarray | None] = []
         self.model_ms: list[float] = []
         self.conditions: list[float] = []  # of the translation covariance, per refined scan
-        self.covariances: list[np.ndarray] = []  # of each kept scan's relative pose (previous frame)
+        self.timings: list[tuple[str, dict[str, float]]] = []  # per kept scan: winning guess, stage times (ms)
+        # of each kept scan's relative pose (previous kept scan's frame); None where it starts a chain
+        self.covariances: list[np.ndarray | None] = []
+        self._reset = False  # the pipeline restarted its chain on a scan the run dropped
 
     def step(self, stamp: float, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         result = self.pipeline.process(stamp, points, times)
         if result.first and result.event is not None:  # replay disables resets; a reset would break the chain
+            self._reset = True
             raise ScanError(f"odometry reset: {result.event}")
         self.model_relatives.append(np.eye(4) if result.first else result.model_relative)
-        self.covariances.append(result.covariance)
+        self.covariances.append(None if result.first or self._reset else result.covariance)
+        self._reset = False
         self.model_ms.append(sum(result.timings_ms.get(k, 0.0) for k in ("preprocess", "encode", "register")))
+        self.timings.append((result.candidate, result.timings_ms))
         if result.condition is not None:
             self.conditions.append(result.condition)
         return np.eye(4) if result.first else result.relative
@@ -110,6 +116,9 @@ class MethodRun:
     skipped: list[tuple[int, str]] = field(default_factory=list)
     peak_mem_mb: float | None = None
     gpu_peak_mem_mb: float | None = None
+    # pipeline methods: per kept scan, the published covariance of its pose in the previous kept scan's frame
+    # (6x6, x y z rx ry rz, left perturbation); None where no pair links them (the first scan, after a reset)
+    covariances: list[np.ndarray | None] = field(default_factory=list)
 
 
 def run_method(method: OdometryMethod, frames: Iterable[Frame], total: int | None = None,
@@ -208,23 +217,44 @@ def run_all(names: list[str], make: Callable[[str], OdometryMethod], reader: Seq
             if isinstance(method, PipelineMethod):
                 method.pipeline.close()  # its model process
         runs[name] = run
+        if isinstance(method, PipelineMethod):
+            run.covariances = method.covariances
         if isinstance(method, PipelineMethod) and name == MODEL_METHOD:
             stats = dataclasses.asdict(method.pipeline.stats)
+            stats.update(stage_times(method.timings[WARMUP_SCANS:], run.ms[WARMUP_SCANS:]))
             if method.conditions:  # how evenly the geometry constrains x, y, z (degenerate above 150)
                 stats["condition_median"] = float(np.median(method.conditions))
                 stats["condition_max"] = float(np.max(method.conditions))
             if method.pipeline.config.refinement == "map" and len(run.poses) > 1:  # the published covariance
-                stats["covariance"] = metrics.covariance_consistency(*relative_pairs(run, gt),
-                                                                     np.stack(method.covariances[1:]))
-            if method.pipeline.config.refinement == "map" and method.pipeline.config.uses_model and run.poses:
+                linked = np.array([c is not None for c in run.covariances[1:]])
+                est, true = relative_pairs(run, gt)
+                covariances = np.array([c for c in run.covariances[1:] if c is not None]).reshape(-1, 6, 6)
+                stats["covariance"] = metrics.covariance_consistency(est[linked], true[linked], covariances)
+            config = method.pipeline.config  # the model's own row: only where it saw every pair
+            if config.refinement == "map" and config.uses_model and config.model_schedule == "every_scan" and run.poses:
                 runs[MODEL_ONLY_METHOD] = method.model_run(run)
     ordered = {n: runs[n] for n in [MODEL_METHOD, MODEL_ONLY_METHOD, *names] if n in runs}
     return ordered, gt, stats
 
 
+def stage_times(timings: list[tuple[str, dict[str, float]]], ms: list[float]) -> dict[str, dict[str, float]]:
+    """Where the time went (steady-state scans): each stage's mean ms a scan (0 where a scan skipped it),
+    and the mean and largest ms a scan by winning initial guess."""
+    stages = sorted({k for _, row in timings for k in row})
+    by_guess: dict[str, list[float]] = {}
+    for (candidate, _), total in zip(timings, ms):
+        by_guess.setdefault(candidate, []).append(total)
+    return {"stages_ms_mean": {k: float(np.mean([row.get(k, 0.0) for _, row in timings])) for k in stages},
+            "ms_by_guess": {k: {"scans": len(v), "mean": float(np.mean(v)), "max": float(np.max(v))}
+                            for k, v in sorted(by_guess.items())}}
+
+
 def add_pipeline_stats(result: dict[str, object], stats: dict[str, object]) -> None:
-    """metrics.json: the counts under ``pipeline``; the recovery's cost is a runtime key."""
-    counts = {k: v for k, v in stats.items() if k != "recovery_ms"}
+    """metrics.json: the counts under ``pipeline``; the recovery's cost and the stage times are runtime keys
+    (metrics.TIMING_KEYS) beside the method's other times."""
+    timing = ("recovery_ms", "stages_ms_mean", "ms_by_guess")
+    counts = {k: v for k, v in stats.items() if k not in timing}
     recoveries = int(stats["recoveries"])  # type: ignore[arg-type]
     result["pipeline"] = counts
+    result.update({k: stats[k] for k in timing[1:] if k in stats})
     result["recovery_ms_mean"] = float(stats["recovery_ms"]) / recoveries if recoveries else None  # type: ignore[arg-type]

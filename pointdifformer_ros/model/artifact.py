@@ -161,7 +161,7 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     """Validate the archive (see module docstring) and return its metadata, without loading programs."""
     path = Path(path)
     if not path.is_file():
-        raise UserError(f"model file {path}: no such file")
+        raise UserError(f"model file {path}: {'is a folder, not a .pt2 file' if path.is_dir() else 'no such file'}")
     try:
         with zipfile.ZipFile(path) as zf:
             names = {_strip_root(n): n for n in zf.namelist()}

@@ -1,6 +1,9 @@
 """Training checkpoints: plain dicts of tensors and JSON-able values, saved atomically, loaded with weights_only."""
 from __future__ import annotations
 
+import pickle
+import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -40,10 +43,17 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     """Load a checkpoint dict safely (weights_only=True); UserError naming the file when it is unusable."""
     path = Path(path)
     if not path.is_file():
-        raise UserError(f"checkpoint {path}: no such file")
+        raise UserError(f"checkpoint {path}: {'is a folder, not a file' if path.is_dir() else 'no such file'}")
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; anything else is not a checkpoint
+        raise UserError(f"checkpoint {path}: cannot be read (not a PyTorch checkpoint: torch.save writes a zip "
+                        f"archive, these {path.stat().st_size:,} bytes are none)")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # corrupt zip, truncated file, disallowed pickle global, ...
+    except pickle.UnpicklingError as exc:  # torch's message is advice to load unsafely; name the object instead
+        found = re.search(r"WeightsUnpickler error:\s*(.+?)(?:\n\n|$)", str(exc), re.S)
+        what = " ".join((found.group(1) if found else type(exc).__name__).split())[:200]
+        raise UserError(f"checkpoint {path}: holds more than tensors and plain values, refused ({what})") from None
+    except Exception as exc:  # corrupt zip, truncated file, ...
         raise UserError(f"checkpoint {path}: cannot be read ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
     if not isinstance(ckpt, dict) or any(key not in ckpt for key in _REQUIRED):
         raise UserError(f"checkpoint {path}: not a PointDifformer checkpoint (needs keys {', '.join(_REQUIRED)})")

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 import pointdifformer_ros
-from pointdifformer_ros.atomic import jsonable
+from pointdifformer_ros.atomic import check_output_file, jsonable
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.model.artifact import write_artifact
 from pointdifformer_ros.model.config import ModelConfig
@@ -76,7 +76,7 @@ def export_model(model: PointDifformer, out: str | Path, num_points: int | None 
         raise UserError(f"precision {sorted(unknown)}: expected one of {', '.join(PRECISIONS)}")
     precisions = tuple(p for p in PRECISIONS if p in set(precisions) | {"float32"})
     cfg = model.config
-    n = int(num_points or cfg.num_points)
+    n = int(cfg.num_points if num_points is None else num_points)
     if n < max(cfg.k, cfg.hks.num_eigenpairs + 2):
         raise UserError(f"--num-points {n} is too small for k={cfg.k} and {cfg.hks.num_eigenpairs} HKS eigenpairs")
     for name in ("ode_points", "ode_features", "ode_hks"):
@@ -152,6 +152,9 @@ def artifact_weights(path: str | Path) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     from pointdifformer_ros.model.checkpoint import build_from_checkpoint, load_checkpoint
 
+    check_output_file(args.out, ".pt2")  # before the minutes of export
+    if args.num_points is not None and args.num_points < 1:
+        raise UserError(f"--num-points must be >= 1, got {args.num_points}")
     if args.checkpoint.suffix == ".pt2":  # re-export a model, e.g. to add the int8 programs to an older file
         found = artifact_weights(args.checkpoint)
         model = PointDifformer(ModelConfig.from_dict(found["config"]))

@@ -1,10 +1,13 @@
-"""The model's per-scan step, in this process or in a spawned one beside the map refinement.
+"""The model's side of the pipeline, in this process or in a spawned one beside the map refinement.
 
 On a 2-core CPU the refinement's C++ parts (kiss-icp, small_gicp) hold the GIL, so a model *thread*
 beside them was slower than running one after the other; a model *process* runs truly in parallel.
-Both executors run the same :func:`model_step`, so their results are the same for the same threads.
-Encodings stay where they were made: the pipeline holds an opaque handle to its previous scan's.
-Scans reach the model process through shared memory (:class:`PointChannel`).
+Both executors hold the recent scans in a :class:`~pointdifformer_ros.model.store.ScanStore` and answer
+from it, so their results are the same for the same threads. The pipeline hands every scan over at once
+(``submit``, which never waits) and asks for a pair's registration only when it needs one; a scan travels
+to the model process when a pair needs it, or at once with ``encode_ahead`` (the process then encodes the
+newest scan while idle, skipping scans it has no time for). Scans reach the model process each in a memfd
+of its own (:class:`ScanChannel`).
 """
 from __future__ import annotations
 
@@ -14,89 +17,17 @@ import os
 import socket
 import subprocess
 import sys
-import time
 import weakref
 from multiprocessing.connection import Connection
 from pathlib import Path
-from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from pointdifformer_ros.errors import ScanError, UserError
-from pointdifformer_ros.geometry import make_pose
-from pointdifformer_ros.preprocess import PreprocessConfig, preprocess_samplings
-from pointdifformer_ros.registration import Registrar, average_registrations, register_passes
-
-
-@dataclass
-class ModelOutcome:
-    """One scan through the model: a handle to its encodings, its registration against the previous
-    scan (None without a previous scan or when every sampling was invalid) and its quality."""
-
-    handle: Any
-    relative: np.ndarray | None
-    quality: float
-    timings_ms: dict[str, float] = field(default_factory=dict)
-
-
-# A started model step: call it for its outcome (or its ScanError).
-PendingStep = Callable[[], ModelOutcome]
-
-
-@contextlib.contextmanager
-def torch_threads(threads: int | None) -> Iterator[None]:
-    """torch's intra-op threads set to ``threads`` inside the block (None: unchanged)."""
-    if threads is None:
-        yield
-        return
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-def model_step(registrar: Registrar, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
-               previous: list[object] | None, passes: int = 1,
-               register_threads: int | None = None) -> tuple[list[object], np.ndarray | None, float, dict[str, float]]:
-    """Sample, encode and (with a previous scan's encodings) register, ``passes`` times
-    (:func:`register_passes`): (encodings, relative, quality, ms). The registration runs on
-    ``register_threads`` torch threads (None: as set)."""
-    t0 = time.perf_counter()
-    sampled = preprocess_samplings(points, preprocess, seeds)
-    t1 = time.perf_counter()
-    encoded = [registrar.encode(s) for s in sampled]
-    t2 = time.perf_counter()
-    timings = {"preprocess": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3}
-    if previous is None:
-        return encoded, None, 0.0, timings
-    with torch_threads(register_threads):
-        regs = [register_passes(registrar, p, c, s, passes) for p, c, s in zip(previous, encoded, sampled)]
-    timings["register"] = (time.perf_counter() - t2) * 1e3
-    good = [r for r in regs if r.valid and np.isfinite(r.rotation).all() and np.isfinite(r.translation).all()]
-    if not good:
-        return encoded, None, 0.0, timings
-    quality = sum(float(r.quality) for r in good) / len(regs)  # an invalid sampling counts as quality 0
-    return encoded, average_registrations(good), quality, timings
-
-
-def yaw_hypotheses(registrar: Registrar, points: np.ndarray, preprocess: PreprocessConfig, seed: int,
-                   yaws_deg: Sequence[float], previous: list[object],
-                   passes: int = 1) -> Iterator[tuple[float, np.ndarray]]:
-    """Recovery: the model (``passes`` passes) on the current scan turned by each yaw, as relative poses
-    of the unturned scan, one yaw at a time (a caller may refine each while the next one is computed)."""
-    sampled = preprocess_samplings(points, preprocess, [seed])[0]
-    for yaw in yaws_deg:
-        turn = make_pose(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))
-        turned = (sampled @ turn[:3, :3].T).astype(np.float32)
-        reg = register_passes(registrar, previous[0], registrar.encode(turned), turned, passes)
-        if reg.valid and np.isfinite(reg.rotation).all() and np.isfinite(reg.translation).all():
-            yield float(yaw), make_pose(reg.rotation, reg.translation) @ turn
+from pointdifformer_ros.model.store import ModelOutcome, PendingStep, ScanStore
+from pointdifformer_ros.preprocess import PreprocessConfig
+from pointdifformer_ros.registration import Registrar
 
 
 # from this many points up the model's chain outlasts the refinement's on a float32 CPU (AVX2, 2 cores: ~118
@@ -107,95 +38,100 @@ SLOW_MODEL_POINTS = 512
 def register_threads(configured: int, device: str, precision: str, num_points: int) -> int:
     """The model process's registration threads: ``configured``, or for 0 two where the refinement waits
     for the model (float32 or int8 attention on a CPU with two cores or more, at least SLOW_MODEL_POINTS points),
-    else one. Measured on a 2-core AVX2 CPU (scripts/pipeline_rounds.py; README, Speed): at 512 points two
-    took the registration from 45-48 to 30 ms and the pipeline from ~138 to ~125 ms a scan; at 256 points
-    two made it 100-103 ms against 86-91 with one; with bf16 attention on a 2-core AVX-512 CPU two slowed
-    it too (1.71-1.80x -> 2.04-2.19x KISS-ICP)."""
+    else one. Measured on a 2-core AVX2 CPU (scripts/pipeline_rounds.py; docs/measurements.md): at 512 points
+    two took the registration from 45-48 to 30 ms."""
     if configured:
         return configured
     slow = device == "cpu" and precision in ("float32", "int8") and num_points >= SLOW_MODEL_POINTS
     return 2 if slow and (os.cpu_count() or 1) >= 2 else 1
 
 
-class LocalModel:
-    """The model step in this process: the handle is the encodings themselves."""
-
-    def __init__(self, registrar: Registrar):
-        self.registrar = registrar
-
-    def start(self, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
-              previous: Any, passes: int = 1) -> PendingStep:
-        """Run the step now; the returned PendingStep gives its outcome (or raises its ScanError)."""
-        try:
-            outcome = ModelOutcome(*model_step(self.registrar, points, preprocess, seeds, previous, passes))
-        except ScanError as exc:
-            error = exc
-            return lambda: _raise(error)
-        return lambda: outcome
-
-    def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
-                   previous: Any, passes: int = 1) -> Iterator[tuple[float, np.ndarray]]:
-        return yaw_hypotheses(self.registrar, points, preprocess, seed, yaws_deg, previous, passes)
-
-    def close(self) -> None:
-        pass
+def _answered(compute: Callable[[], ModelOutcome]) -> PendingStep:
+    """``compute`` run now; the PendingStep gives its outcome or raises its ScanError."""
+    try:
+        outcome = compute()
+    except ScanError as exc:
+        error = exc
+        return lambda: _raise(error)
+    return lambda: outcome
 
 
 def _raise(error: Exception) -> Any:
     raise error
 
 
-class PointChannel:
-    """Scans to the model process through shared memory (a memfd both processes map) instead of the
-    socket: a 1.5 MB HDL-64E scan through the socket cost the refinement ~2 ms a scan (measured), more
-    when the model's core was busy. One scan at a time: the model process copies it out before it answers.
-    Where memfd is missing (not Linux) the points go through the socket as before."""
+class LocalModel:
+    """The model in this process: each scan is encoded when a pair first needs it."""
 
-    def __init__(self, fd: int | None):
-        self.fd = fd  # None: through the socket
-        self._map: mmap.mmap | None = None
+    def __init__(self, registrar: Registrar):
+        self.store = ScanStore(registrar)
+        self._next = 0
 
-    @classmethod
-    def create(cls) -> "PointChannel":
-        """The sending side: a new memfd (none where the OS has no memfd)."""
-        return cls(os.memfd_create("pointdifformer-scan") if hasattr(os, "memfd_create") else None)
+    def submit(self, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
+               keep: int | None) -> int:
+        """Hold a scan (a copy) for later pairs; returns its handle. ``keep``: the one older scan to keep."""
+        self._next += 1
+        self.store.add(self._next, np.array(points), preprocess, seeds, keep)
+        return self._next
 
-    def write(self, points: np.ndarray) -> Any:
-        """What to send in place of a scan (N, >= 3): its shape, or float32 x, y, z through the socket.
-        A C-contiguous float32 scan is sent whole (one memcpy; picking x, y, z cost ~1 ms more)."""
+    def request(self, previous: int, handle: int, passes: int = 1) -> PendingStep:
+        """The registration of scan ``handle`` to ``previous``, computed now."""
+        return _answered(lambda: self.store.register(previous, handle, passes))
+
+    def hypotheses(self, handle: int, previous: int, yaws_deg: Sequence[float],
+                   passes: int = 1) -> Iterator[tuple[float, np.ndarray]]:
+        return self.store.hypotheses(handle, previous, yaws_deg, passes)
+
+    def close(self) -> None:
+        pass
+
+
+class ScanChannel:
+    """Scans to the model process, each in a memfd of its own whose descriptor goes over the socket
+    (SCM_RIGHTS): the sender never waits for the model process, which may still be encoding an earlier
+    scan, and no later scan overwrites one not yet read. A 1.5 MB HDL-64E scan through the socket itself
+    cost ~2 ms a scan (measured) and blocked while the model process was busy. Where memfd is missing (not
+    Linux) the points go through the socket."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.shared = hasattr(os, "memfd_create")
+
+    def send(self, conn: Connection, message: tuple, points: np.ndarray) -> None:
+        """``message`` with the scan's float32 x, y, z (N, >= 3) appended: its shape, the points through the
+        descriptor that follows; or the points themselves."""
         points = np.asarray(points)
         if points.ndim != 2 or points.dtype != np.float32 or not points.flags.c_contiguous:
             points = np.ascontiguousarray(points[:, :3], dtype=np.float32)
-        if self.fd is None:
-            return np.ascontiguousarray(points[:, :3])
-        size = max(points.nbytes, 1)
-        if self._map is None or len(self._map) < size:
-            if self._map is not None:
-                self._map.close()
-            os.ftruncate(self.fd, size + size // 2)  # room to grow: a denser scan need not remap
-            self._map = mmap.mmap(self.fd, size + size // 2)
-        self._map[: points.nbytes] = memoryview(points).cast("B")
-        return tuple(points.shape)
+        if not self.shared:
+            conn.send((*message, np.ascontiguousarray(points[:, :3])))
+            return
+        fd = os.memfd_create("pointdifformer-scan", os.MFD_CLOEXEC)
+        try:
+            if points.nbytes:
+                os.ftruncate(fd, points.nbytes)
+                with mmap.mmap(fd, points.nbytes) as memory:
+                    memory[:] = points.reshape(-1).view(np.uint8)
+            conn.send((*message, tuple(points.shape)))
+            socket.send_fds(self.sock, [b"s"], [fd])
+        finally:
+            os.close(fd)
 
-    def read(self, sent: Any) -> np.ndarray:
-        """The points that ``write`` sent as ``sent`` (a copy: the next scan overwrites the memory)."""
+    def receive(self, sent: Any) -> np.ndarray:
+        """The points of a message whose last item is ``sent`` (read from the descriptor that follows it)."""
         if isinstance(sent, np.ndarray):
             return sent
-        size = os.fstat(self.fd).st_size
-        if self._map is None or len(self._map) != size:
-            if self._map is not None:
-                self._map.close()
-            self._map = mmap.mmap(self.fd, size)
-        count = int(np.prod(sent))
-        return np.frombuffer(self._map, dtype=np.float32, count=count).reshape(sent).copy()
-
-    def close(self) -> None:
-        if self._map is not None:
-            self._map.close()
-            self._map = None
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
+        _, fds, _, _ = socket.recv_fds(self.sock, 1, 1)
+        try:
+            count = int(np.prod(sent))
+            if count == 0:
+                return np.zeros(sent, dtype=np.float32)
+            with mmap.mmap(fds[0], count * 4, prot=mmap.PROT_READ) as memory:
+                points = np.frombuffer(memory, dtype=np.float32, count=count).reshape(sent).copy()
+            return points[:, :3]
+        finally:
+            for fd in fds:
+                os.close(fd)
 
 
 class ModelProcessError(RuntimeError):
@@ -203,71 +139,84 @@ class ModelProcessError(RuntimeError):
 
 
 class ModelProcess:
-    """The model step in a child process with its own copy of the artifact (``path``), so that it
-    runs on another core while the refinement runs here. ``start`` returns at once. Encodings stay
-    in the child; the handle is an integer, and only the handle passed as ``previous`` (and the new
-    one) are kept there. The child is a fresh interpreter (``python -m``), not a fork or a
-    multiprocessing spawn: neither ROS threads nor the caller's main module are carried into it.
+    """The model in a child process with its own copy of the artifact (``path``), so that it runs on
+    another core while the refinement runs here. :meth:`submit` returns at once. Encodings stay in the child; a handle is an integer. The child is a fresh
+    interpreter (``python -m``), not a fork or a multiprocessing spawn: neither ROS threads nor the
+    caller's main module are carried into it.
 
-    Threads: the child samples and encodes on ``threads`` torch threads, beside the refinement, and
-    registers (recovery's hypotheses too) on ``register_threads`` (two help where the refinement waits
-    long for the model; README, Speed). The count is fixed, not chosen by
-    whether the refinement already waits: torch's reductions on one and on two threads differ in the
-    last bit, and the pose must not depend on timing (same scans, same poses)."""
+    Threads: the child samples and encodes on ``threads`` torch threads and registers (recovery's
+    hypotheses too) on ``register_threads``. The counts are fixed for a run, not chosen by whether the
+    refinement waits: torch's reductions on one and on two threads differ in the last bit, and the pose
+    must not depend on timing. ``encode_ahead``: encode each new scan while idle (see ScanStore)."""
 
     def __init__(self, path: str, device: str = "cpu", precision: str = "auto", threads: int = 1,
-                 register_threads: int = 1):
+                 register_threads: int = 1, encode_ahead: bool = False):
         ours, theirs = socket.socketpair()
-        self._points = PointChannel.create()
         package_root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
-        shared = [] if self._points.fd is None else [self._points.fd]
         self._process = subprocess.Popen(
             [sys.executable, "-m", "pointdifformer_ros.model.worker", str(theirs.fileno()), str(path), device,
-             precision, str(int(threads)), str(int(register_threads)), str(shared[0] if shared else -1)],
-            pass_fds=[theirs.fileno(), *shared], env=env, stdin=subprocess.DEVNULL)
+             precision, str(int(threads)), str(int(register_threads)), str(int(encode_ahead))],
+            pass_fds=[theirs.fileno()], env=env, stdin=subprocess.DEVNULL)
         theirs.close()
+        self._channel = ScanChannel(socket.socket(fileno=os.dup(ours.fileno())))
         self._conn = Connection(ours.detach())
         self._pending = False
         self._next = 0
-        self._closer = weakref.finalize(self, _stop, self._process, self._conn, self._points)
+        self._encode_ahead = encode_ahead
+        # scans not sent yet (without encode_ahead a scan travels only when a pair needs it): handle -> message
+        self._unsent: dict[int, tuple[np.ndarray, PreprocessConfig, list[int]]] = {}
+        self._closer = weakref.finalize(self, _stop, self._process, self._conn, self._channel)
         self._receive()  # the model loaded (or its UserError)
 
-    def start(self, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
-              previous: Any, passes: int = 1) -> PendingStep:
-        self._finish_pending()
+    def submit(self, points: np.ndarray, preprocess: PreprocessConfig, seeds: Sequence[int],
+               keep: int | None) -> int:
+        """Hand a scan over without waiting; returns its handle. ``keep``: the one older scan to keep. With
+        ``encode_ahead`` the scan travels now; else a copy waits here until a pair needs it."""
         self._next += 1
-        handle = self._next
-        xyz = self._points.write(points)
-        self._send(("step", handle, xyz, preprocess, list(seeds), previous, int(passes)))
+        self._unsent = {k: v for k, v in self._unsent.items() if k == keep}
+        self._unsent[self._next] = (np.array(np.asarray(points)[:, :3], dtype=np.float32), preprocess, list(seeds))
+        if self._encode_ahead:
+            self._deliver(self._next, keep)
+        return self._next
+
+    def _deliver(self, handle: int, keep: int | None) -> None:
+        """Send scan ``handle`` if it has not travelled yet (the model process then keeps it and ``keep``)."""
+        held = self._unsent.pop(handle, None)
+        if held is None:
+            return
+        points, preprocess, seeds = held
+        try:
+            self._channel.send(self._conn, ("scan", handle, preprocess, seeds, keep), points)
+        except OSError:
+            raise ModelProcessError(f"the model process has stopped (exit code {self._process.poll()})") from None
+
+    def request(self, previous: int, handle: int, passes: int = 1) -> PendingStep:
+        """Ask for the registration of scan ``handle`` to ``previous``; returns at once."""
+        self._finish_pending()
+        self._deliver(previous, None)
+        self._deliver(handle, previous)
+        self._send(("register", previous, handle, int(passes)))
         self._pending = True
 
         def result() -> ModelOutcome:
             if not self._pending:
-                raise RuntimeError("model step result already taken")
+                raise RuntimeError("model registration already taken")
             self._pending = False
-            relative, quality, timings = self._receive()
-            return ModelOutcome(handle, relative, quality, timings)
+            return ModelOutcome(*self._receive())
 
         return result
 
-    def hypotheses(self, points: np.ndarray, preprocess: PreprocessConfig, seed: int, yaws_deg: Sequence[float],
-                   previous: Any, passes: int = 1) -> Iterator[tuple[float, np.ndarray]]:
-        """The yaw hypotheses as the model process finds them: each arrives while the next is computed,
-        so the caller refines one beside the model's work on the next. Closing the iterator early stops
-        the model process after the hypothesis in hand."""
+    def hypotheses(self, handle: int, previous: int, yaws_deg: Sequence[float],
+                   passes: int = 1) -> "HypothesisStream":
+        """The yaw hypotheses as the model process finds them, requested now: the model process works on
+        them while the caller does something else first, and each arrives while the next is computed.
+        Closing the stream early stops the model process after the hypothesis in hand."""
         self._finish_pending()
-        xyz = self._points.write(points)
-        self._send(("yaws", xyz, preprocess, seed, list(yaws_deg), previous, int(passes)))
-        try:
-            while (found := self._receive()) is not None:  # an error there ends the stream: it propagates
-                yield found
-        except GeneratorExit:  # closed early
-            self._send(("stop",))
-            with contextlib.suppress(ScanError):
-                while self._receive() is not None:  # what it found before the stop arrived
-                    pass
-            raise
+        self._deliver(previous, None)
+        self._deliver(handle, previous)
+        self._send(("yaws", handle, previous, list(yaws_deg), int(passes)))
+        return HypothesisStream(self)
 
     def close(self) -> None:
         self._closer()
@@ -275,10 +224,8 @@ class ModelProcess:
     def _finish_pending(self) -> None:
         if self._pending:  # a result never taken (its scan failed early): drain it
             self._pending = False
-            try:
+            with contextlib.suppress(ScanError):
                 self._receive()
-            except ScanError:
-                pass
 
     def _send(self, message: tuple) -> None:
         try:
@@ -296,23 +243,56 @@ class ModelProcess:
         raise {"scan": ScanError, "user": UserError}.get(kind, RuntimeError)(payload)
 
 
-def _stop(process: subprocess.Popen, conn: Connection, points: PointChannel) -> None:
-    try:
+class HypothesisStream:
+    """The yaw hypotheses streaming from a model process: an iterator of (yaw, relative pose) that ends
+    where the process ends the stream (or raises its ScanError); ``close`` ends it early, draining what
+    the process sent before its stop, so that the next request is answered in step."""
+
+    def __init__(self, process: ModelProcess):
+        self._process = process
+        self._open = True
+
+    def __iter__(self) -> "HypothesisStream":
+        return self
+
+    def __next__(self) -> tuple[float, np.ndarray]:
+        if not self._open:
+            raise StopIteration
+        try:
+            found = self._process._receive()
+        except BaseException:  # the stream ended with an error (a ScanError, a stopped process)
+            self._open = False
+            raise
+        if found is None:
+            self._open = False
+            raise StopIteration
+        return found
+
+    def close(self) -> None:
+        if self._open:
+            self._open = False
+            self._process._send(("stop",))
+            with contextlib.suppress(ScanError):
+                while self._process._receive() is not None:  # what it found before the stop arrived
+                    pass
+
+
+def _stop(process: subprocess.Popen, conn: Connection, channel: ScanChannel) -> None:
+    with contextlib.suppress(OSError):
         conn.send(("close",))
-    except OSError:
-        pass
     conn.close()
+    channel.sock.close()
     try:
         process.wait(timeout=5)
     except subprocess.TimeoutExpired:
         process.kill()
         process.wait()
-    points.close()
 
 
-def _serve(conn: Any, path: str, device: str, precision: str, threads: int,
-           register_threads: int, points_fd: int = -1) -> None:
-    """The model process: load the artifact, then answer requests until "close" or a closed pipe."""
+def _serve(conn: Connection, sock: socket.socket, path: str, device: str, precision: str, threads: int,
+           register_threads: int, encode_ahead: bool) -> None:
+    """The model process: load the artifact, then answer requests until "close" or a closed pipe,
+    encoding the newest scan whenever no request waits."""
     import torch
 
     torch.set_num_threads(threads)
@@ -327,34 +307,30 @@ def _serve(conn: Any, path: str, device: str, precision: str, threads: int,
         conn.send(("user", f"cannot load model {path}: {type(exc).__name__}: {exc}"))
         return
     conn.send(("ok", None))
-    channel = PointChannel(points_fd if points_fd >= 0 else None)
-    encodings: dict[int, list[object]] = {}
+    channel, store = ScanChannel(sock), ScanStore(registrar, register_threads, encode_ahead)
     while True:
-        try:
-            message = conn.recv()
-        except (EOFError, OSError):
+        if not conn.poll() and store.work():  # idle: encode ahead
+            continue
+        message = conn.recv()
+        kind = message[0]
+        if kind == "close":
             return
-        if message[0] == "close":
-            return
-        if message[0] == "stop":  # the end of a stream of hypotheses (below), which has ended
+        if kind == "stop":  # the end of a stream of hypotheses (below), which has ended
             continue
         try:
-            if message[0] == "step":
-                _, handle, sent, preprocess, seeds, previous, passes = message
-                points = channel.read(sent)
-                encoded, relative, quality, timings = model_step(
-                    registrar, points, preprocess, seeds, encodings.get(previous), passes, register_threads)
-                encodings = {k: v for k, v in encodings.items() if k == previous}
-                encodings[handle] = encoded
-                conn.send(("ok", (relative, quality, timings)))
+            if kind == "scan":  # no answer: the sender does not wait
+                _, handle, preprocess, seeds, keep, sent = message
+                store.add(handle, channel.receive(sent), preprocess, seeds, keep)
+            elif kind == "register":
+                _, previous, handle, passes = message
+                outcome = store.register(previous, handle, passes)
+                conn.send(("ok", (outcome.relative, outcome.quality, outcome.timings_ms)))
             else:
-                _, sent, preprocess, seed, yaws, previous, passes = message
-                points = channel.read(sent)
-                with torch_threads(register_threads):
-                    for found in yaw_hypotheses(registrar, points, preprocess, seed, yaws, encodings[previous], passes):
-                        conn.send(("ok", found))
-                        if conn.poll():  # "stop" (or "close"): the caller needs no more; read below
-                            break
+                _, handle, previous, yaws, passes = message
+                for found in store.hypotheses(handle, previous, yaws, passes):
+                    conn.send(("ok", found))
+                    if conn.poll():  # "stop" (or "close"): the caller needs no more; read below
+                        break
                 conn.send(("ok", None))
         except ScanError as exc:
             conn.send(("scan", str(exc)))
@@ -364,9 +340,19 @@ def _serve(conn: Any, path: str, device: str, precision: str, threads: int,
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
-if __name__ == "__main__":
+def main(argv: list[str]) -> None:
+    """The model process's entry point; it ends quietly when its parent goes (a closed pipe, Ctrl-C)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent closes this one
-    _fd, _path, _device, _precision, _threads, _register_threads, _points_fd = sys.argv[1:8]
-    _serve(Connection(int(_fd)), _path, _device, _precision, int(_threads), int(_register_threads), int(_points_fd))
+    fd, path, device, precision, threads, register, ahead = argv[:7]
+    conn = Connection(int(fd))
+    try:
+        _serve(conn, socket.socket(fileno=os.dup(int(fd))), path, device, precision, int(threads), int(register),
+               ahead == "1")
+    except (EOFError, OSError):  # the parent has gone (BrokenPipeError, a reset): nothing left to answer
+        pass
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

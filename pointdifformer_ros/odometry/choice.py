@@ -30,6 +30,17 @@ def guesses_agree(alignments: list[Alignment], best: Alignment, config: Refineme
     return len(refined) == 2 and config.same_basin(refined["velocity"], refined["model"])
 
 
+def guesses_turn_alike(alignments: list[Alignment], degrees: float) -> bool:
+    """Whether the velocity and the model guesses, refined, turn alike (their yaws within ``degrees``): a
+    knock turns at least one of them away, so where they turn alike only their translation is in doubt
+    (a gap: walls sliding along walls), which the recovery's shifted starts search, not its yaw hypotheses."""
+    refined = {a.candidate: a.relative for a in alignments if a.candidate in ("velocity", "model")}
+    if len(refined) < 2:
+        return False
+    yaws = [np.degrees(np.arctan2(refined[k][1, 0], refined[k][0, 0])) for k in ("velocity", "model")]
+    return abs((yaws[0] - yaws[1] + 180.0) % 360.0 - 180.0) < degrees
+
+
 def best_alignment(alignments: list[Alignment], config: RefinementConfig) -> Alignment:
     """The best-fitting alignment; the first (the velocity guess, when run) wins a tie (within
     ``config.tie``): where the data cannot tell candidates apart (a corridor), the motion prior is the

@@ -13,12 +13,14 @@ MAX_SAMPLINGS = 16
 MAX_PASSES = 10
 REFINEMENTS = ("map", "none")
 INITIAL_GUESSES = ("auto", "model", "velocity")
+MODEL_SCHEDULES = ("on_demand", "every_scan")
 DEFAULT_RECOVERY_YAWS = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 180.0)
 DEFAULT_RECOVERY_FIT = 0.4
 DEFAULT_RECOVERY_MAX_GAP = 1.5
 DEFAULT_RECOVERY_SHIFT_M = 2.0
 MAX_RECOVERY_SHIFT_M = 10.0
 DEFAULT_VELOCITY_STEP_GAP = 0.45
+DEFAULT_VELOCITY_STEP_FIT = 0.25
 MAX_GAP = 60.0  # s: the largest time setting accepted (recovery_max_gap, recovery_time_limit, velocity_step_gap)
 # the node's recovery_time_limit (s): with one coarse step in flight, the model's hypothesis in hand and the
 # fine step after it, a scan takes at most ~0.8 s more, so the next gap stays under max_time_gap (3 s)
@@ -34,6 +36,14 @@ class PipelineConfig:
     reset_on_backwards: bool = True  # a stamp going backwards resets the chain (else the scan is skipped)
     refinement: str = "map"  # map: the model's proposal refined against a local map; none: the model alone
     initial_guess: str = "auto"  # auto: model and constant velocity, best fit wins; or only one of them
+    # on_demand: the model registers a pair only when KISS-ICP's velocity step fails its checks (no velocity,
+    # a long gap, a fit under min_fit, a step outside the prediction's basin), off the critical path
+    # otherwise; every_scan: every pair, the main path waiting for it (the model's own row in replay)
+    model_schedule: str = "on_demand"
+    # the model process encodes each new scan while idle, so that a pair it is asked for is answered sooner.
+    # Off by default: on a 2-core CPU an encoding beside KISS-ICP's step made that step twice as slow
+    # (memory traffic, measured: docs/measurements.md); for a model on a GPU or a CPU with cores to spare
+    model_encode_ahead: bool = False
     refine: RefinementConfig = field(default_factory=RefinementConfig)
     # over a longer gap (s) since the last accepted scan, once a velocity is known, the velocity guess goes
     # coarse to fine like the others instead of straight into KISS-ICP's step (0: never). Live at a turn that
@@ -41,6 +51,11 @@ class PipelineConfig:
     # took 0.04-0.15 s and was right, and its slowness opened the next, longer gap (README, Running live).
     # 0.25 s made the held-out drive's --drop-frames 10 row worse (4.99 against 4.65 cm); 0.45 did not (4.59)
     velocity_step_gap: float = DEFAULT_VELOCITY_STEP_GAP
+    # likewise where the prediction itself fits the last scan below this (the fit score; 0: never): a knock,
+    # or a velocity a knock made wrong. From such a prediction KISS-ICP's step ran 70-1100 ms a scan and
+    # landed wrong on half of them (held-out drive with knocks); right predictions fit 0.35-0.7 (the demo,
+    # the corridor: 5th percentile 0.6)
+    velocity_step_fit: float = DEFAULT_VELOCITY_STEP_FIT
     recovery_yaws_deg: tuple[float, ...] = DEFAULT_RECOVERY_YAWS  # tried when the primary guesses fit poorly
     # the yaw hypotheses run when the best primary guess fits below this (0: never). Above min_fit on
     # purpose: a wrong local minimum can fit just over it, where right alignments of the simulated
@@ -84,6 +99,8 @@ class PipelineConfig:
             raise UserError(f"refinement must be one of {', '.join(REFINEMENTS)}, got {self.refinement!r}")
         if self.initial_guess not in INITIAL_GUESSES:
             raise UserError(f"initial_guess must be one of {', '.join(INITIAL_GUESSES)}, got {self.initial_guess!r}")
+        if self.model_schedule not in MODEL_SCHEDULES:
+            raise UserError(f"model_schedule must be one of {', '.join(MODEL_SCHEDULES)}, got {self.model_schedule!r}")
         if self.refinement == "none" and self.initial_guess == "velocity":
             raise UserError("initial_guess velocity needs refinement map (without it there is no estimate)")
         _check_count("model_threads", self.model_threads)
@@ -92,6 +109,8 @@ class PipelineConfig:
         if not all(np.isfinite(self.recovery_yaws_deg)) or any(abs(y) > 180 for y in self.recovery_yaws_deg):
             raise UserError(f"recovery_yaws_deg must be finite degrees in [-180, 180], "
                             f"got {list(self.recovery_yaws_deg)}")
+        if not 0.0 <= self.velocity_step_fit <= 1.0:  # also rejects NaN
+            raise UserError(f"velocity_step_fit must be in [0, 1] (0: never), got {self.velocity_step_fit}")
         if not 0.0 <= self.recovery_fit <= 1.0:  # also rejects NaN
             raise UserError(f"recovery_fit must be in [0, 1] (0: no recovery), got {self.recovery_fit}")
         for name, zero in (("recovery_max_gap", "any gap"), ("velocity_step_gap", "never"),

@@ -54,6 +54,9 @@ class RefinementConfig:
     coarse_gates: tuple[float, ...] = (1.5,)
     coarse_iterations: int = 30
     num_neighbors: int = 20  # for the GICP covariances (10 saved 11 ms a scan but failed 2 more held-out pairs)
+    # the covariance's GICP normal equations are summed over about this many of the fit score's probe points
+    # and scaled to the cloud
+    linearise_points: int = 500
     fit_distance: float = 0.25  # tight inlier gate of the fit score
     min_fit: float = 0.3  # below it no candidate fits (right alignments score 0.35-0.7 by overlap, wrong ones 0.2-0.3)
     same_basin_m: float = 0.4  # two poses closer than this and same_basin_deg lie in one basin
@@ -117,6 +120,7 @@ class PreparedScan:
     cloud: object = None  # small_gicp.PointCloud over cloud_points (MapRefiner.index)
     tree: object = None  # small_gicp.KdTree over cloud
     covariances: bool = False  # cloud carries every point's covariance (MapRefiner.complete)
+    sparse: object = None  # small_gicp.PointCloud over a coarser grid, with covariances (MapRefiner.sparse)
     probe_covariances: np.ndarray | None = None  # (len(probe), 3, 3), for the linearisation
 
 
@@ -297,34 +301,47 @@ class MapRefiner:
         return se3_exp(self.velocity * dt)
 
     def coarse(self, scan: PreparedScan, guess: np.ndarray, candidate: str,
-               gates: tuple[float, ...] | None = None) -> Alignment:
+               gates: tuple[float, ...] | None = None, sparse: bool = False) -> Alignment:
         """Wide-gate scan-to-scan GICP from ``guess`` (relative to the last accepted scan), through
-        ``gates`` (default ``coarse_gates``)."""
+        ``gates`` (default ``coarse_gates``), of the scan's cloud or, ``sparse``, of that cloud on a grid twice
+        as coarse (:meth:`sparse`: for the recovery's many guesses), its normal equations scaled to the cloud."""
         c = self.config
         assert self.previous is not None
         self.complete(self.previous)
-        self.complete(scan)
+        source = self.sparse(scan) if sparse else self.complete(scan).cloud
         start = nearest_rotation(guess)
         for gate in gates or c.coarse_gates:  # coarse to fine: the first gate admits the guess's error
-            result = self._sg.align(self.previous.cloud, scan.cloud, self.previous.tree, init_T_target_source=start,
+            result = self._sg.align(self.previous.cloud, source, self.previous.tree, init_T_target_source=start,
                                     registration_type="GICP", max_correspondence_distance=gate,
                                     max_iterations=c.coarse_iterations, num_threads=c.num_threads)
             start = np.asarray(result.T_target_source, dtype=np.float64)
         relative = start
         if not np.isfinite(relative).all():
             return Alignment(nearest_rotation(guess), 0.0, candidate)
-        return Alignment(relative, self.fit(scan, relative), candidate, np.asarray(result.H, dtype=np.float64),
-                         float(result.error), int(result.num_inliers))
+        ratio = len(scan.cloud_points) / source.size()
+        return Alignment(relative, self.fit(scan, relative), candidate, np.asarray(result.H, dtype=np.float64) * ratio,
+                         float(result.error) * ratio, int(round(result.num_inliers * ratio)))
+
+    def sparse(self, scan: PreparedScan) -> object:
+        """``scan``'s cloud on a grid twice as coarse, with its covariances (built once): the source of the
+        coarse steps, a third to a quarter of the points, as many times faster."""
+        if scan.sparse is None:
+            c = self.config
+            scan.sparse = self._sg.PointCloud(self._voxel_down_sample(scan.cloud_points, 2 * c.coarse_voxel_size))
+            tree = self._sg.KdTree(scan.sparse, num_threads=c.num_threads)
+            self._sg.estimate_covariances(scan.sparse, tree, num_neighbors=c.num_neighbors,
+                                          num_threads=c.covariance_threads)
+        return scan.sparse
 
     def shifted(self, scan: PreparedScan, around: Alignment, shift_m: float, candidate: str) -> list[Alignment]:
-        """Coarse from ``around`` moved ``shift_m`` along +-x and +-y of the previous scan's frame: a wrong
+        """Sparse coarse from ``around`` moved ``shift_m`` along +-x and +-y of the previous scan's frame: a wrong
         local minimum (walls sliding along walls) can hold a coarse result a metre from the truth, out of
         reach of one gate; one of these starts lies within it."""
         alignments = []
         for axis, sign in ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0)):
             start = around.relative.copy()
             start[axis, 3] += sign * shift_m
-            alignments.append(self.coarse(scan, start, candidate))
+            alignments.append(self.coarse(scan, start, candidate, sparse=True))
         return alignments
 
     def linearise(self, scan: PreparedScan, alignment: Alignment) -> Alignment:
@@ -336,20 +353,21 @@ class MapRefiner:
         previous = self.previous
         assert previous is not None
         self.index(scan)
+        points = scan.probe[:: max(1, len(scan.probe) // c.linearise_points)]
         if scan.probe_covariances is None:
-            scan.probe_covariances = plane_covariances(scan.cloud_points, scan.tree, scan.probe, c.num_neighbors,
+            scan.probe_covariances = plane_covariances(scan.cloud_points, scan.tree, points, c.num_neighbors,
                                                        c.num_threads)
-        hessian, error, inliers = gicp_normal_equations(scan.probe, scan.probe_covariances, previous.cloud_points,
+        hessian, error, inliers = gicp_normal_equations(points, scan.probe_covariances, previous.cloud_points,
                                                         previous.tree, nearest_rotation(alignment.relative),
                                                         c.coarse_gates[-1], c.num_neighbors, c.num_threads)
-        ratio = len(scan.cloud_points) / len(scan.probe)
+        ratio = len(scan.cloud_points) / len(points)
         return dataclasses.replace(alignment, hessian=hessian * ratio, error=error * ratio,
                                    inliers=int(round(inliers * ratio)))
 
-    def fit(self, scan: PreparedScan, relative: np.ndarray) -> float:
-        """Fit score of ``relative`` (see the module docstring)."""
+    def fit(self, scan: PreparedScan, relative: np.ndarray, stride: int = 1) -> float:
+        """Fit score of ``relative`` (see the module docstring), on every ``stride``-th probe point."""
         assert self.previous is not None
-        moved = transform_points(relative, scan.probe)
+        moved = transform_points(relative, scan.probe[::stride])
         _, sq = self.previous.tree.batch_nearest_neighbor_search(moved, num_threads=self.config.num_threads)
         sq = np.asarray(sq, dtype=np.float64)
         return float(np.mean(sq < self.config.fit_distance ** 2))

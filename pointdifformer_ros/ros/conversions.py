@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, Pose, Quaternion, Transform, Twist, Vector3
-from scipy.spatial.transform import Rotation
 
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.geometry import make_pose, quaternion_xyzw, rotation_from_quaternion

@@ -11,7 +11,7 @@ from std_msgs.msg import Header
 
 from pointdifformer_ros.errors import ScanError
 from pointdifformer_ros.geometry import body_twist, invert, lidar_to_base, transform_covariance
-from pointdifformer_ros.odometry.pipeline import StepResult, covariance_from_quality
+from pointdifformer_ros.odometry.results import StepResult, covariance_from_quality
 from pointdifformer_ros.ros.conversions import copy_stamp, pose_msg, transform_msg, twist_msg
 from pointdifformer_ros.ros.parameters import NodeSettings
 
@@ -28,9 +28,11 @@ class ScanOutputs:
     path: Path | None  # None when path_length is 0
 
 
-def scan_outputs(s: NodeSettings, stamp: Time, result: StepResult, extrinsic: np.ndarray, tf: bool) -> ScanOutputs:
-    """The messages of one pipeline step, in base_frame, stamped with the cloud's ``stamp``;
-    ``tf``: also the transform. ScanError when anything would be non-finite."""
+def scan_outputs(s: NodeSettings, stamp: Time, result: StepResult, extrinsic: np.ndarray, base_frame: str,
+                 tf: bool) -> ScanOutputs:
+    """The messages of one pipeline step, in ``base_frame`` (the parameter, or the cloud's frame where it is
+    empty), stamped with the cloud's ``stamp``; ``tf``: also the transform. ScanError when anything would be
+    non-finite."""
     pose = lidar_to_base(result.pose, extrinsic)
     relative = lidar_to_base(result.relative, extrinsic)
     if s.covariance_mode == "estimate":
@@ -53,22 +55,22 @@ def scan_outputs(s: NodeSettings, stamp: Time, result: StepResult, extrinsic: np
                         ("twist covariance", twist_covariance)):
         if not np.all(np.isfinite(value)):
             raise ScanError(f"non-finite {name}; odometry reset to keep NaN off the outputs")
-    odom = Odometry(header=Header(stamp=copy_stamp(stamp), frame_id=s.odom_frame), child_frame_id=s.base_frame)
+    odom = Odometry(header=Header(stamp=copy_stamp(stamp), frame_id=s.odom_frame), child_frame_id=base_frame)
     odom.pose.pose = pose_msg(pose)
     odom.pose.covariance = pose_covariance.reshape(-1)
     odom.twist.twist = twist_msg(linear, angular)
     odom.twist.covariance = twist_covariance.reshape(-1)
-    rel = PoseWithCovarianceStamped(header=Header(stamp=copy_stamp(stamp), frame_id=s.base_frame))
+    rel = PoseWithCovarianceStamped(header=Header(stamp=copy_stamp(stamp), frame_id=base_frame))
     rel.pose.pose = pose_msg(relative)
     rel.pose.covariance = covariance.reshape(-1)
     transform = None
     if tf:
         transform = TransformStamped(header=Header(stamp=copy_stamp(stamp)))
         if s.invert_tf:
-            transform.header.frame_id, transform.child_frame_id = s.base_frame, s.odom_frame
+            transform.header.frame_id, transform.child_frame_id = base_frame, s.odom_frame
             transform.transform = transform_msg(invert(pose))
         else:
-            transform.header.frame_id, transform.child_frame_id = s.odom_frame, s.base_frame
+            transform.header.frame_id, transform.child_frame_id = s.odom_frame, base_frame
             transform.transform = transform_msg(pose)
     path = None
     if s.path_length > 0:

@@ -7,7 +7,8 @@ Subscribes ``points`` (sensor_msgs/PointCloud2; remap it). The callback only enq
 message; a worker thread converts, registers and publishes, stamped with the cloud's stamp:
 
 - ``~/odometry`` (nav_msgs/Odometry): pose of ``base_frame`` in ``odom_frame`` (``base_frame`` at
-  the first scan of the chain), pose covariance in ROS order (x, y, z, rx, ry, rz) accumulated along
+  the first scan of the chain; an empty ``base_frame``, the default, is the cloud's own frame: the
+  odometry of the LiDAR, as KISS-ICP's node gives it, with no extrinsic to know), pose covariance in ROS order (x, y, z, rx, ry, rz) accumulated along
   the chain from the per-pair covariances (``covariance_mode: estimate``; ``quality`` / ``constant``:
   the per-pair diagonal of the model-alone mode), twist in ``base_frame`` from the motion since the
   previous scan (SE(3) log / dt). The first scan of a chain publishes identity, zero twist and a
@@ -60,7 +61,7 @@ from pointdifformer_ros.registration import Registrar
 from pointdifformer_ros.pointcloud2 import NS_PER_S, read_scan, stamp_to_ns
 from pointdifformer_ros.ros.conversions import matrix_from_transform_msg
 from pointdifformer_ros.ros.messages import ScanOutputs, scan_outputs
-from pointdifformer_ros.ros.parameters import NodeSettings, declare_settings
+from pointdifformer_ros.ros.parameters import NodeSettings, declare_settings, unknown_parameters
 from pointdifformer_ros.ros.worker import LatestQueue, NodeCounters, _WarnLimiter, percentile
 
 NODE_NAME = "pointdifformer"
@@ -81,6 +82,8 @@ class OdometryNode(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         self.settings = declare_settings(self)
         s = self.settings
+        for line in unknown_parameters(self):
+            self.get_logger().warning(line)
         self._warn = _WarnLimiter(self.get_logger())
         pipeline_config = s.pipeline
         if not pipeline_config.uses_model:
@@ -100,7 +103,7 @@ class OdometryNode(Node):
         if self._tf2 is not None:
             if s.publish_tf:
                 self._tf_broadcaster = self._tf2.TransformBroadcaster(self)
-            if s.base_to_lidar is None:
+            if s.base_frame and s.base_to_lidar is None:
                 self._tf_buffer = self._tf2.Buffer()
                 self._tf_listener = self._tf2.TransformListener(self._tf_buffer, self)
         elif s.publish_tf:
@@ -128,7 +131,8 @@ class OdometryNode(Node):
             self._worker.start()
         self.get_logger().info(
             f"PointDifformer odometry on '{self.resolve_topic_name('points')}' ({s.qos_reliability}) with "
-            f"{model} on {self.device}; {s.odom_frame} -> {s.base_frame}, "
+            f"{model} on {self.device}; {s.odom_frame} -> "
+            f"{s.base_frame or 'the frame_id of each cloud (base_frame is empty: odometry of the LiDAR frame)'}, "
             f"N={s.preprocess.num_points}, refinement {s.refinement}, initial guess {s.initial_guess}, "
             f"model process {s.model_process and s.refinement == 'map'}, queue {s.queue_size}")
 
@@ -211,6 +215,7 @@ class OdometryNode(Node):
         s = self.settings
         lidar_frame = s.lidar_frame or msg.header.frame_id
         extrinsic = self.extrinsic(lidar_frame)
+        base_frame = s.base_frame or lidar_frame
         scan = read_scan(msg)
         stamp_ns = stamp_to_ns(msg.header.stamp)
         result = self.pipeline.process(stamp_ns / NS_PER_S, scan.xyz, scan.time)  # as the bag reader
@@ -227,7 +232,8 @@ class OdometryNode(Node):
                             f"the LiDAR direction {np.round(v[:, -1], 2).tolist()} (standard deviation "
                             f"{np.sqrt(w[-1]):.3f} m; a corridor or tunnel?); the covariance carries it")
         try:
-            outputs = scan_outputs(self.settings, msg.header.stamp, result, extrinsic, tf=self._tf_broadcaster is not None)
+            outputs = scan_outputs(self.settings, msg.header.stamp, result, extrinsic, base_frame,
+                                   tf=self._tf_broadcaster is not None)
         except ScanError:
             # Overflow from an absurd motion: restart the chain rather than carry a non-finite pose.
             self.reset()
@@ -238,16 +244,21 @@ class OdometryNode(Node):
         return outputs
 
     def extrinsic(self, lidar_frame: str) -> np.ndarray:
-        """T_base_lidar for this LiDAR frame; ScanError (nothing published) when it is unknown."""
+        """T_base_lidar for this LiDAR frame (identity without base_frame: the odometry is of the LiDAR
+        frame itself); ScanError (nothing published) when it is unknown."""
         s = self.settings
+        if not lidar_frame:
+            raise ScanError("the cloud has no header.frame_id and lidar_frame is not set")
+        if not s.base_frame:
+            if lidar_frame == s.odom_frame:
+                raise ScanError(f"the cloud's frame is '{lidar_frame}', the odom_frame: set another odom_frame")
+            return np.eye(4)
         if lidar_frame == s.base_frame:
             return np.eye(4)
         if s.base_to_lidar is not None:
             return s.base_to_lidar
         if lidar_frame in self._extrinsics:
             return self._extrinsics[lidar_frame]
-        if not lidar_frame:
-            raise ScanError("the cloud has no header.frame_id and lidar_frame is not set")
         if self._tf_buffer is None:
             raise ScanError(f"base_frame '{s.base_frame}' differs from the LiDAR frame '{lidar_frame}' and "
                             "base_to_lidar is not set (tf2_ros is not importable for a TF lookup): set "

@@ -3,6 +3,7 @@ constraints), from which the ROS declarations, :class:`NodeSettings` and its val
 ``config/pointdifformer.yaml`` is the user-facing copy of the defaults (a test keeps them equal)."""
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, fields, make_dataclass
 from typing import Any, Callable
 
@@ -13,7 +14,8 @@ from rclpy.parameter import Parameter
 
 from pointdifformer_ros.errors import UserError
 from pointdifformer_ros.odometry.config import (INITIAL_GUESSES, LIVE_RECOVERY_TIME_LIMIT, MAX_GAP, MAX_PASSES,
-                                                MAX_RECOVERY_SHIFT_M, MAX_SAMPLINGS, REFINEMENTS, PipelineConfig)
+                                                MAX_RECOVERY_SHIFT_M, MAX_SAMPLINGS, MODEL_SCHEDULES, REFINEMENTS,
+                                                PipelineConfig)
 from pointdifformer_ros.odometry.refinement import MAX_THREADS, RefinementConfig
 from pointdifformer_ros.preprocess import PreprocessConfig
 from pointdifformer_ros.ros.conversions import extrinsic_from_list
@@ -72,6 +74,13 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("initial_guess", _PIPE.initial_guess, "refinement's initial guesses: auto (model and constant "
               "velocity, best fit wins), model, or velocity (no model pass; no recovery from knocks)",
               choices=INITIAL_GUESSES),
+    ParamSpec("model_schedule", _PIPE.model_schedule, "on_demand: the model registers a pair only where KISS-ICP's "
+              "velocity step fails its checks (no velocity yet, a long gap, a fit under the gate, a step outside the "
+              "prediction's basin), at about KISS-ICP's cost a scan; every_scan: every pair, the main path waiting "
+              "for the model (about 2x KISS-ICP's cost on a 2-core CPU)", choices=MODEL_SCHEDULES),
+    ParamSpec("model_encode_ahead", _PIPE.model_encode_ahead, "the model process encodes each new scan while "
+              "idle, so that a pair it is asked for is answered sooner; on a 2-core CPU it slows the refinement "
+              "beside it about 2x (for a GPU or spare cores)"),
     ParamSpec("model_process", _PIPE.model_process, "run the model in its own process beside the refinement "
               "(another core; with refinement map); false: one after the other in the node's process"),
     ParamSpec("model_threads", _PIPE.model_threads, "torch threads of the model process for sampling and "
@@ -88,6 +97,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("velocity_step_gap", _PIPE.velocity_step_gap, "over a longer gap (s) since the last accepted scan "
               "the velocity guess goes coarse to fine like the others, not straight into KISS-ICP's step (slow "
               "and often wrong from a poor prediction); 0: never", float_range=(0.0, MAX_GAP)),
+    ParamSpec("velocity_step_fit", _PIPE.velocity_step_fit, "a constant-velocity prediction that fits the last "
+              "scan below this (the fit score: a knock) goes coarse to fine like the others, not into KISS-ICP's "
+              "step (which iterates long from it and often lands wrong); 0: never", float_range=(0.0, 1.0)),
     ParamSpec("recovery_fit", _PIPE.recovery_fit, "the recovery (the model on the scan turned by each of "
               "recovery_yaws_deg) runs when the best initial guess fits below this and the velocity and model "
               "guesses, refined, do not agree; 0 disables it",
@@ -105,11 +117,12 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "again from the best moved this far along +-x and +-y (m); 0 disables it",
               float_range=(0.0, MAX_RECOVERY_SHIFT_M)),
     ParamSpec("odom_frame", "odom", "odometry frame: base_frame at the first scan"),
-    ParamSpec("base_frame", "base_link", "robot frame the odometry is expressed for"),
+    ParamSpec("base_frame", "", "robot frame the odometry is expressed for; empty = the cloud's own frame "
+              "(odometry of the LiDAR, as KISS-ICP's node; no extrinsic needed)"),
     ParamSpec("lidar_frame", "", "LiDAR frame; empty = the cloud's header.frame_id"),
     ParamSpec("base_to_lidar", None,
               "pose of the LiDAR in base_frame, [x, y, z, qx, qy, qz, qw] (as a static TF base_frame -> "
-              "lidar_frame); unset = identity when the frames match, else looked up on TF",
+              "lidar_frame); unset = identity when the frames match, else looked up on TF; needs base_frame",
               convert=extrinsic_from_list),
     ParamSpec("publish_tf", True, "broadcast odom_frame -> base_frame on /tf (needs tf2_ros)"),
     ParamSpec("invert_tf", False, "broadcast base_frame -> odom_frame instead (another node owns odom)"),
@@ -157,9 +170,11 @@ class _Settings:
         return PipelineConfig(preprocess=self.preprocess, seed=self.seed, samplings=self.samplings,
                               max_time_gap=self.max_time_gap, reset_on_backwards=self.reset_on_backwards,
                               refinement=self.refinement, initial_guess=self.initial_guess,
+                              model_schedule=self.model_schedule, model_encode_ahead=self.model_encode_ahead,
                               model_process=self.model_process, model_threads=self.model_threads,
                               model_register_threads=self.model_register_threads, model_passes=self.model_passes,
-                              velocity_step_gap=self.velocity_step_gap, recovery_fit=self.recovery_fit,
+                              velocity_step_gap=self.velocity_step_gap, velocity_step_fit=self.velocity_step_fit,
+                              recovery_fit=self.recovery_fit,
                               recovery_max_gap=self.recovery_max_gap,
                               recovery_yaws_deg=self.recovery_yaws_deg,
                               recovery_shift_m=self.recovery_shift_m, recovery_time_limit=self.recovery_time_limit,
@@ -185,19 +200,22 @@ class _Settings:
             low, high = spec.float_range or spec.int_range or (None, None)
             if low is not None and not (low <= v[name] <= high):
                 raise UserError(f"parameter {name} must be in [{low}, {high}], got {v[name]!r}")
-        for name in ("odom_frame", "base_frame"):
-            if not v[name].strip():
-                raise UserError(f"parameter {name} must not be empty")
+        if not v["odom_frame"].strip():
+            raise UserError("parameter odom_frame must not be empty")
         for name in ("odom_frame", "base_frame", "lidar_frame"):
             if v[name].startswith("/") or v[name] != v[name].strip():
                 raise UserError(f"parameter {name} = {v[name]!r}: tf2 frame ids have no leading '/' or spaces")
-        if v["odom_frame"] == v["base_frame"]:
-            raise UserError(f"parameters odom_frame and base_frame are both {v['odom_frame']!r}; they must differ")
+        body = "base_frame" if v["base_frame"] else "lidar_frame"  # empty base_frame: odometry of the LiDAR's frame
+        if v["odom_frame"] == v[body]:
+            raise UserError(f"parameters odom_frame and {body} are both {v['odom_frame']!r}; they must differ")
         try:
             PreprocessConfig(**{name: specs[name].setting(v[name]) for name in PREPROCESS_PARAMETERS})
         except UserError as exc:
             raise UserError(f"parameter {str(exc).removeprefix('preprocess.')}") from None
         settings = cls(**{name: spec.setting(v[name]) for name, spec in specs.items()})
+        if not settings.base_frame and settings.base_to_lidar is not None:
+            raise UserError("parameter base_to_lidar is the LiDAR's pose in base_frame: set base_frame too "
+                            "(an empty base_frame is the odometry of the LiDAR's own frame)")
         try:
             settings.pipeline  # noqa: B018 (the pipeline's own checks, e.g. of recovery_yaws_deg)
         except UserError as exc:
@@ -216,6 +234,20 @@ def _has_type(value: Any, expected: type) -> bool:
     if expected is list:
         return isinstance(value, (list, tuple)) and all(_has_type(x, float) for x in value)
     return isinstance(value, expected)
+
+
+def unknown_parameters(node: Node) -> list[str]:
+    """One warning per parameter given to ``node`` (params file, ``-p``) that it never declared, naming
+    the nearest known one; ROS' own ``qos_overrides.*`` are known. rclpy keeps the overrides it was
+    given, declared or not, in ``Node._parameter_overrides``."""
+    lines = []
+    for name in sorted(node._parameter_overrides):
+        if node.has_parameter(name) or name.startswith("qos_overrides."):
+            continue
+        near = difflib.get_close_matches(name, PARAMETER_NAMES, n=1)
+        lines.append(f"unknown parameter {name!r} is ignored" + (f": did you mean {near[0]!r}?" if near else
+                     "; the parameters are listed in config/pointdifformer.yaml"))
+    return lines
 
 
 def declare_settings(node: Node) -> NodeSettings:

@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pointdifformer_ros.atomic import atomic_write, check_output_file
+from pointdifformer_ros.datasets.kitti import read_bin
 from pointdifformer_ros.errors import UserError
 
 RANGE_BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, np.inf)
@@ -116,10 +118,7 @@ def load_kitti(root: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         raise UserError(f"no KITTI scans in {velodyne} (set --data-root or $POINTDIFFORMER_DATA)")
     out = []
     for path in bins:
-        raw = np.fromfile(path, dtype="<f4")
-        if raw.size % 4:
-            raise UserError(f"{path} is truncated")
-        data = raw.reshape(-1, 4)
+        data = read_bin(path, 4)
         out.append((data[:, :3], kitti_scan_lines(data), data[:, 3]))
     return out
 
@@ -143,18 +142,19 @@ def bev_figure(real: np.ndarray, sim: np.ndarray, sim_name: str, path: Path, ext
         ax.set_xlabel("x forward [m]")
         ax.set_ylabel("y left [m]")
     fig.colorbar(sc, ax=axes, shrink=0.8, label="z [m] (sensor frame)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.partial.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=90))
+    finally:
+        plt.close(fig)
 
 
 def realism_report(kitti_root: Path, preset: str = "urban", seed: int = 0, frames: int = 10,
                    image: Path | None = DEFAULT_IMAGE, real_index: int = 12, sim_index: int | None = None) -> str:
-    """Compute the table (returned) and, when ``image``, write the bird's-eye PNG."""
+    """Compute the table (returned) and, when ``image``, write the bird's-eye PNG (its path checked first)."""
     from pointdifformer_ros.simulator.simulate import SimConfig, Simulator
 
+    if image is not None:
+        check_output_file(image, ".png")
     real = load_kitti(kitti_root)
     sim = Simulator(SimConfig(preset=preset, sensor="hdl64", frames=frames, seed=seed))
     sim_scans = [sim.scan(i) for i in range(len(sim))]
