@@ -18,16 +18,16 @@ pointdifformer:
     refinement: map             # map: refined against a local map (cm precision) | none: the model alone (paper)
     initial_guess: auto         # auto: model + constant velocity, best fit wins | model | velocity (no model pass)
     model_schedule: on_demand   # on_demand: the model only where KISS-ICP's velocity step fails its checks (~KISS-ICP's cost) | every_scan: every pair, the node waiting for it (~2x on a 2-core CPU)
-    model_encode_ahead: false   # encode each new scan while the model is idle (faster answers; on a 2-core CPU it halves the refinement's speed: for a GPU or spare cores)
+    model_encode_ahead: false   # encode each new scan while the model is idle (faster answers; on a 2-core CPU every scan 12-15 % slower: for a GPU or spare cores)
     model_process: true         # the model in its own process, on another core beside the refinement
     model_threads: 1            # torch threads of that process for sampling and encoding (beside the refinement)
-    model_register_threads: 0   # ... for the registration and for recovery; 0: auto (2 with float32 attention on a CPU at >= 512 points, else 1: README, Speed)
+    model_register_threads: 0   # ... for the registration and for recovery; 0: auto (2 with float32 attention on a CPU at >= 512 points, else 1: docs/measurements.md, Speed)
     refinement_threads: 1       # KISS-ICP's registration and small_gicp: 1 leaves the other core to the model, same poses every run; more where cores are free (initial_guess velocity, a GPU; README, Which setting to pick), poses then move in the last bits
     model_passes: 1             # model passes per pair, each on the scan moved by the estimate so far; cost x passes
     velocity_step_gap: 0.45     # s; over a longer gap the velocity guess goes coarse to fine like the others, not straight into KISS-ICP's step (slow and often wrong from a poor prediction); 0: never
     velocity_step_fit: 0.25     # a prediction that fits the last scan below this (a knock) goes coarse to fine too, not into KISS-ICP's step; 0: never
-    recovery_fit: 0.4           # the best initial guess fits below this (and the velocity and model guesses disagree): try the yaw hypotheses (README, Recovery); 0 disables
-    recovery_max_gap: 1.5       # s; ... and only over a gap since the last accepted scan up to this (longer: the gap explains the fit, and the recovery's 2-3 s would lengthen the next gap); 0: any gap
+    recovery_fit: 0.4           # the best initial guess fits below this (and the velocity and model guesses disagree): try the yaw hypotheses (docs/design.md, Recovery); 0 disables
+    recovery_max_gap: 1.5       # s; ... and only over a gap since the last accepted scan up to this (longer: the gap explains the fit, and the recovery's time would lengthen the next gap); 0: any gap
     recovery_time_limit: 1.5    # s from a scan's arrival: no further hypothesis after it (a recovery blocks the stream; a scan over max_time_gap resets the chain); 0: no limit, replay's poses on any host
     recovery_yaws_deg: [30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 180.0]  # one model pass each; [] disables
     recovery_shift_m: 2.0       # then, still below recovery_fit: start again from the best moved +-2 m in x and y; 0 disables

@@ -1,4 +1,4 @@
-"""How well right and wrong initial guesses fit: the data behind ``recovery_fit`` (README, Recovery).
+"""How well right and wrong initial guesses fit: the data behind ``recovery_fit`` (docs/design.md, Recovery).
 
 Replays one sequence through the default pipeline with replay's perturbations and records every
 guess the refinement refined coarse (the velocity prediction, the model's guess, the recovery's

@@ -1,4 +1,4 @@
-"""How the recovery's shifted starts (``recovery_shift_m``, README, Recovery) rescue coarse results that
+"""How the recovery's shifted starts (``recovery_shift_m``, docs/design.md, Recovery) rescue coarse results that
 landed in a wrong local minimum: the data behind the shift.
 
 On a simulated drive with ground truth: pairs of frames 1..MAXGAP apart (seeded), each started from its

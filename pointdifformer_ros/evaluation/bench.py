@@ -248,7 +248,8 @@ def _pipeline_pass(registrar: Any, raws: list[np.ndarray], warmup: int, schedule
     return {"rows": rows, "stats": pipeline.stats}
 
 
-def measure_pipeline(registrar: Any, raws: list[np.ndarray], warmup: int, schedule: str = "on_demand") -> dict[str, Any]:
+def measure_pipeline(registrar: Any, raws: list[np.ndarray], warmup: int,
+                     schedule: str = "on_demand") -> dict[str, Any]:
     """The default odometry pipeline (model + map refinement, ``schedule``) beside KISS-ICP's own loop on the
     same scans: the steady state (per-scan medians and p95, the pipeline's stages), then the same scans with
     every KNOCK_EVERY-th knocked (median and largest cost of an abrupt pair, and of the recoveries)."""
@@ -262,7 +263,8 @@ def measure_pipeline(registrar: Any, raws: list[np.ndarray], warmup: int, schedu
     return {"pipeline_schedule": schedule,
             "pipeline_ms_per_scan": statistics.median(pipe), "pipeline_p95_ms": float(np.percentile(pipe, 95)),
             "pipeline_stages_ms": {k: statistics.median(r[2].get(k, 0.0) for r in rows) for k in keys},
-            "pipeline_candidates": dict(steady["stats"].candidates), "pipeline_model_pairs": steady["stats"].model_pairs,
+            "pipeline_candidates": dict(steady["stats"].candidates),
+            "pipeline_model_pairs": steady["stats"].model_pairs,
             "kiss_icp_ms_per_scan": statistics.median(kiss), "kiss_icp_p95_ms": float(np.percentile(kiss, 95)),
             "knocked": {"pairs": len(abrupt),
                         "pipeline_ms_median": statistics.median(r[0] for r in abrupt) if abrupt else None,
@@ -371,9 +373,10 @@ def _print_row(device: str, n: int, r: dict[str, Any]) -> None:
               f"{r['kiss_icp_p95_ms']:.1f}); stages (ms): {stages}")
         k = r["knocked"]
         if k["pairs"]:
-            recovery = f", {k['recoveries']} recoveries" + (f" of {k['recovery_ms_mean']:.0f} ms" if k["recoveries"] else "")
-            print(f"  knocked ({KNOCK_YAW_DEG:g} deg, {KNOCK_SHIFT_M:g} m every {KNOCK_EVERY} scans; {k['pairs']} abrupt "
-                  f"pairs): pipeline {k['pipeline_ms_median']:.1f} ms median, {k['pipeline_ms_max']:.1f} max; KISS-ICP "
+            recovery = f", {k['recoveries']} recoveries"
+            recovery += f" of {k['recovery_ms_mean']:.0f} ms" if k["recoveries"] else ""
+            print(f"  knocked ({KNOCK_YAW_DEG:g} deg, {KNOCK_SHIFT_M:g} m every {KNOCK_EVERY} scans; "
+                  f"{k['pairs']} abrupt pairs): pipeline {k['pipeline_ms_median']:.1f} ms median, {k['pipeline_ms_max']:.1f} max; KISS-ICP "
                   f"{k['kiss_icp_ms_median']:.1f} median, {k['kiss_icp_ms_max']:.1f} max{recovery}")
     for route, row in r.get("hks_methods", {}).items():
         err = f", max rel err vs full dense {row['max_rel_err']:.1e}" if "max_rel_err" in row else ""

@@ -145,6 +145,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     met.add_argument("--model-schedule", choices=MODEL_SCHEDULES, default=PipelineConfig.model_schedule,
                      help="on_demand (default): the model registers a pair only where KISS-ICP's velocity step "
                           f"fails its checks; every_scan: every pair (adds the {MODEL_ONLY_METHOD} row)")
+    met.add_argument("--model-encode-ahead", action="store_true",
+                     help="the model process encodes each new scan while idle (model_encode_ahead: true)")
     per = parser.add_argument_group("robustness (the paper's perturbations, applied to every method)")
     per.add_argument("--noise-sigma", type=_non_negative, default=0.0, metavar="S",
                      help="Gaussian noise N(0, S) in metres on every coordinate")
@@ -283,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.model_passes <= MAX_PASSES:
         raise UserError(f"--model-passes must be in [1, {MAX_PASSES}], got {args.model_passes}")
     settings = dict(samplings=args.samplings, refinement=args.refinement, initial_guess=args.initial_guess,
-                    model_schedule=args.model_schedule,
+                    model_schedule=args.model_schedule, model_encode_ahead=args.model_encode_ahead,
                     model_passes=args.model_passes, recovery_fit=args.recovery_fit,
                     recovery_yaws_deg=tuple(args.recovery_yaws), recovery_shift_m=args.recovery_shift,
                     recovery_max_gap=args.recovery_max_gap, recovery_time_limit=args.recovery_time_limit,

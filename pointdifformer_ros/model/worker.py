@@ -140,8 +140,8 @@ class ModelProcessError(RuntimeError):
 
 class ModelProcess:
     """The model in a child process with its own copy of the artifact (``path``), so that it runs on
-    another core while the refinement runs here. :meth:`submit` returns at once. Encodings stay in the child; a handle is an integer. The child is a fresh
-    interpreter (``python -m``), not a fork or a multiprocessing spawn: neither ROS threads nor the
+    another core while the refinement runs here. :meth:`submit` returns at once. Encodings stay in the
+    child; a handle is an integer. The child is a fresh interpreter (``python -m``), not a fork or a multiprocessing spawn: neither ROS threads nor the
     caller's main module are carried into it.
 
     Threads: the child samples and encodes on ``threads`` torch threads and registers (recovery's

@@ -22,7 +22,7 @@ def guesses_agree(alignments: list[Alignment], best: Alignment, config: Refineme
     """Whether the velocity guess and the model's guess, refined, lie in one basin and ``best`` fits
     (>= min_fit): two guesses, one with no motion prior, found the same pose, so the yaw hypotheses are
     not needed. A long gap lowers a right fit (live, 0.8 s at 5 m/s: 0.36 for a pose 0.12 m off); the
-    recovery's 2-3 s there made the next gap longer still."""
+    recovery (then 2-3 s) made the next gap longer still."""
     if best.fit < config.min_fit:
         return False
     # the coarse results (KISS-ICP's step, listed first under "velocity", is overwritten)

@@ -41,14 +41,14 @@ class PipelineConfig:
     # otherwise; every_scan: every pair, the main path waiting for it (the model's own row in replay)
     model_schedule: str = "on_demand"
     # the model process encodes each new scan while idle, so that a pair it is asked for is answered sooner.
-    # Off by default: on a 2-core CPU an encoding beside KISS-ICP's step made that step twice as slow
-    # (memory traffic, measured: docs/measurements.md); for a model on a GPU or a CPU with cores to spare
+    # Off by default: on a 2-core CPU the encodings beside the refinement made the demo's scans 12-15 % slower
+    # (docs/measurements.md, Where the time goes); for a model on a GPU or a CPU with cores to spare
     model_encode_ahead: bool = False
     refine: RefinementConfig = field(default_factory=RefinementConfig)
     # over a longer gap (s) since the last accepted scan, once a velocity is known, the velocity guess goes
     # coarse to fine like the others instead of straight into KISS-ICP's step (0: never). Live at a turn that
     # step ran 0.5-1.3 s from the poor prediction and landed in wrong minima where scan-to-scan GICP from it
-    # took 0.04-0.15 s and was right, and its slowness opened the next, longer gap (README, Running live).
+    # took 0.04-0.15 s and was right, and its slowness opened the next, longer gap (docs/measurements.md, Live).
     # 0.25 s made the held-out drive's --drop-frames 10 row worse (4.99 against 4.65 cm); 0.45 did not (4.59)
     velocity_step_gap: float = DEFAULT_VELOCITY_STEP_GAP
     # likewise where the prediction itself fits the last scan below this (the fit score; 0: never): a knock,
@@ -59,20 +59,20 @@ class PipelineConfig:
     recovery_yaws_deg: tuple[float, ...] = DEFAULT_RECOVERY_YAWS  # tried when the primary guesses fit poorly
     # the yaw hypotheses run when the best primary guess fits below this (0: never). Above min_fit on
     # purpose: a wrong local minimum can fit just over it, where right alignments of the simulated
-    # tuning drives (README, Recovery) fit 0.40 or more and wrong ones at most 0.25
+    # tuning drives (docs/design.md, Recovery) fit 0.40 or more and wrong ones at most 0.25
     recovery_fit: float = DEFAULT_RECOVERY_FIT
-    # and only over a gap up to this (s; 0: any gap). A recovery costs 2-3 s on a 2-core CPU, so live it
-    # opens a gap that long, over which a right pose fits poorly too, and the next recovery the next (a turn:
-    # gaps of 1.0, 2.4, 2.5, 2.0 s, four map restarts, 73 m off). Above every gap where a recovery helped
-    # (knocks with --drop-frames 10: 0 of 38 off with it or without; 0.6 s failed 3; README, Recovery)
+    # and only over a gap up to this (s; 0: any gap). A recovery cost 2-3 s on a 2-core CPU (the yaws first,
+    # full clouds), so live it opened a gap that long, over which a right pose fits poorly too, and the next
+    # recovery the next (a turn: gaps of 1.0, 2.4, 2.5, 2.0 s, four map restarts, 73 m off). Above every gap where a recovery helped
+    # (knocks with --drop-frames 10: 0 of 38 off with it or without; 0.6 s failed 3; docs/design.md, Recovery)
     recovery_max_gap: float = DEFAULT_RECOVERY_MAX_GAP
     # then, still below recovery_fit, coarse again from the best moved this far along +-x and +-y (m; 0:
     # not): starts 2.5-5 m off land in a wrong minimum. On four simulated tuning drives (scripts/shift_search.py,
-    # README, Recovery) 2 m mended 246 of 253 such pairs, 1.5 m 234, 0.5 m 89, 3 m 246; none broke a right one
+    # docs/design.md, Recovery) 2 m mended 246 of 253 such pairs, 1.5 m 234, 0.5 m 89, 3 m 246; none broke a right one
     recovery_shift_m: float = DEFAULT_RECOVERY_SHIFT_M
     # wall time (s) from a scan's arrival after which its recovery tries no further hypothesis and no shifted
     # start (0: no limit, the same poses on any host). For a live node: a recovery blocks the stream, and a
-    # scan that takes over max_time_gap resets the chain (README, Running live); with a limit, poses depend
+    # scan that takes over max_time_gap resets the chain (docs/measurements.md, Live); with a limit, poses depend
     # on the host's speed
     recovery_time_limit: float = 0.0
     # translation condition number above which the geometry counts as degenerate: replay medians
@@ -86,7 +86,8 @@ class PipelineConfig:
     model_process: bool = True
     model_threads: int = 1  # torch threads of the model process for sampling and encoding (beside the refinement)
     # torch threads of the model process for the registration and recovery, fixed for a run (the count moves
-    # torch's results in the last bit: it must not follow timing); 0: auto (worker.register_threads; README, Speed)
+    # torch's results in the last bit: it must not follow timing); 0: auto (worker.register_threads;
+    # docs/measurements.md, Speed)
     model_register_threads: int = 0
     # passes of the model per pair: each further one registers the current scan moved by the estimate so
     # far (train_global.yaml's held-out pairs within 1 m / 5 deg: 29.6 % with 1 pass, 44.8 % with 5)

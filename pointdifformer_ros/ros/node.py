@@ -134,7 +134,8 @@ class OdometryNode(Node):
             f"{model} on {self.device}; {s.odom_frame} -> "
             f"{s.base_frame or 'the frame_id of each cloud (base_frame is empty: odometry of the LiDAR frame)'}, "
             f"N={s.preprocess.num_points}, refinement {s.refinement}, initial guess {s.initial_guess}, "
-            f"model process {s.model_process and s.refinement == 'map'}, queue {s.queue_size}")
+            f"model {s.model_schedule}, model process {s.model_process and s.refinement == 'map'}, "
+            f"queue {s.queue_size}")
 
     def _load_model(self, s: NodeSettings) -> tuple[Registrar, str]:
         """The exported model on the resolved device; every failure becomes one UserError line."""
@@ -331,6 +332,7 @@ class OdometryNode(Node):
         values.update({f"initial_guess_{k}": v for k, v in sorted(pipe.candidates.items()) if k != "first"})
         values.update(map_restarts=pipe.map_restarts, recoveries=pipe.recoveries, mirrors_refused=pipe.mirrors,
                       recoveries_cut=pipe.recoveries_cut, model_restarts=pipe.model_restarts,
+                      model_pairs=pipe.model_pairs,
                       recovery_ms_mean=round(pipe.recovery_ms / pipe.recoveries, 1) if pipe.recoveries else 0.0,
                       degenerate_scans=pipe.degenerate)
         window_degenerate = pipe.degenerate - self._reported_degenerate

@@ -79,8 +79,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "prediction's basin), at about KISS-ICP's cost a scan; every_scan: every pair, the main path waiting "
               "for the model (about 2x KISS-ICP's cost on a 2-core CPU)", choices=MODEL_SCHEDULES),
     ParamSpec("model_encode_ahead", _PIPE.model_encode_ahead, "the model process encodes each new scan while "
-              "idle, so that a pair it is asked for is answered sooner; on a 2-core CPU it slows the refinement "
-              "beside it about 2x (for a GPU or spare cores)"),
+              "idle, so that a pair it is asked for is answered sooner; on a 2-core CPU it slows every scan by "
+              "12-15 % (for a GPU or spare cores)"),
     ParamSpec("model_process", _PIPE.model_process, "run the model in its own process beside the refinement "
               "(another core; with refinement map); false: one after the other in the node's process"),
     ParamSpec("model_threads", _PIPE.model_threads, "torch threads of the model process for sampling and "
@@ -106,7 +106,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               float_range=(0.0, 1.0)),
     ParamSpec("recovery_max_gap", _PIPE.recovery_max_gap, "the recovery runs only over a gap since the last "
               "accepted scan up to this (s): over a longer one a poor fit is what the gap brings, and the "
-              "recovery's 2-3 s would make the next gap longer; 0: any gap", float_range=(0.0, MAX_GAP)),
+              "recovery's time would make the next gap longer; 0: any gap", float_range=(0.0, MAX_GAP)),
     ParamSpec("recovery_time_limit", LIVE_RECOVERY_TIME_LIMIT, "wall time (s) from a scan's arrival after which "
               "its recovery tries no further hypothesis: a recovery blocks the stream, and a scan that takes longer "
               "than max_time_gap resets the chain; 0: no limit (the same poses as replay on any host)",
