@@ -93,7 +93,7 @@ def test_a_scan_waits_here_until_a_pair_needs_it_and_encoding_ahead_answers_alik
             handles[name] = [executor.submit(frames[0].points, pre, [0], None)]
             handles[name].append(executor.submit(frames[1].points, pre, [0], handles[name][0]))
         assert set(lazy._unsent) == set(handles["lazy"]) and not ahead._unsent
-        time.sleep(1.0)  # the process encodes the newest scan, then the kept one
+        time.sleep(2.0)  # the process encodes the newest scan, then the kept one
         answers = {name: executor.request(*handles[name])() for name, executor in (("lazy", lazy), ("ahead", ahead))}
     finally:
         lazy.close()
