@@ -226,10 +226,10 @@ def _pipeline_pass(registrar: Any, raws: list[np.ndarray], warmup: int, schedule
     scan in turn so that both see the machine in the same state; with ``knocked``, every KNOCK_EVERY-th
     scan knocked. Per timed scan: both wall times, the pipeline's stages, and whether the pair was abrupt."""
     from pointdifformer_ros.evaluation.baselines import ScanToMapOdometry
-    from pointdifformer_ros.odometry.pipeline import OdometryPipeline, PipelineConfig
+    from pointdifformer_ros.evaluation.runner import replay_pipeline_config
+    from pointdifformer_ros.odometry.pipeline import OdometryPipeline
 
-    pipeline = OdometryPipeline(registrar, PipelineConfig(max_time_gap=0.0, reset_on_backwards=False,
-                                                          preprocess=registrar.preprocess, model_schedule=schedule))
+    pipeline = OdometryPipeline(registrar, replay_pipeline_config(registrar.preprocess, model_schedule=schedule))
     kiss = ScanToMapOdometry("kiss-icp")
     rows = []
     try:

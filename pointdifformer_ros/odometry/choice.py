@@ -7,13 +7,21 @@ import numpy as np
 from pointdifformer_ros.odometry.refinement import Alignment, RefinementConfig
 
 
+def yaw_deg(relative: np.ndarray) -> float:
+    """The yaw (degrees) of a relative pose."""
+    return float(np.degrees(np.arctan2(relative[1, 0], relative[0, 0])))
+
+
+def yaw_apart(a: np.ndarray, b: np.ndarray) -> float:
+    """How far (degrees, 0-180) the yaws of two relative poses lie apart."""
+    return abs((yaw_deg(a) - yaw_deg(b) + 180.0) % 360.0 - 180.0)
+
+
 def mirror_twin(alignments: list[Alignment], best: Alignment, ambiguity: float) -> Alignment | None:
     """An alignment that fits about as well as ``best`` (within ``ambiguity``) but is turned more
     than 90 deg of yaw from it: the mirror solution of a nearly symmetric scene, or None."""
-    yaw = np.degrees(np.arctan2(best.relative[1, 0], best.relative[0, 0]))
     for other in alignments:
-        turn = np.degrees(np.arctan2(other.relative[1, 0], other.relative[0, 0])) - yaw
-        if other.fit >= best.fit - ambiguity and abs((turn + 180.0) % 360.0 - 180.0) > 90.0:
+        if other.fit >= best.fit - ambiguity and yaw_apart(other.relative, best.relative) > 90.0:
             return other
     return None
 
@@ -37,8 +45,7 @@ def guesses_turn_alike(alignments: list[Alignment], degrees: float) -> bool:
     refined = {a.candidate: a.relative for a in alignments if a.candidate in ("velocity", "model")}
     if len(refined) < 2:
         return False
-    yaws = [np.degrees(np.arctan2(refined[k][1, 0], refined[k][0, 0])) for k in ("velocity", "model")]
-    return abs((yaws[0] - yaws[1] + 180.0) % 360.0 - 180.0) < degrees
+    return yaw_apart(refined["velocity"], refined["model"]) < degrees
 
 
 def best_alignment(alignments: list[Alignment], config: RefinementConfig) -> Alignment:
